@@ -1,0 +1,112 @@
+"""The `rdcr` operator command: argument parsing, output (text or --json) and exit codes.
+
+Each command group lives in its own module under ``coordinator.cli`` and exposes
+``register(subparsers)``; a command's handler takes the parsed arguments and returns a
+``CommandResult``. Exit codes: 0 done, 2 invalid command line or input file, 3 valid but
+cannot be done. With ``--json`` an error is ``{"error": {"code", "message"}}`` on stdout;
+there is always one clear line on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from coordinator.errors import InputError, RdcrError
+
+# Command-group modules, imported lazily so that `rdcr ik` never loads Zenoh or CAN.
+COMMAND_MODULES: tuple[str, ...] = ("coordinator.cli.geometry",)
+
+
+@dataclass
+class CommandResult:
+    """What a command produced: a JSON-able payload and the text shown to a person."""
+
+    payload: dict[str, Any]
+    text: str = ""
+    exit_code: int = 0
+    files: list[str] = field(default_factory=list)
+
+
+Handler = Callable[[argparse.Namespace], CommandResult]
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose errors become InputError (exit 2, JSON-aware) instead of SystemExit."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise InputError(f"{self.prog}: {message}")
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float, rejecting NaN and infinities with a clear message."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full `rdcr` parser with every command group registered."""
+    parser = _Parser(
+        prog="rdcr",
+        description="RDCR: rapidly-deployable cable robot control. "
+        "Every command takes --json (anywhere on the line) for machine-readable output.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for module_name in COMMAND_MODULES:
+        importlib.import_module(module_name).register(subparsers)
+    return parser
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+def _emit_error(error: RdcrError, as_json: bool) -> int:
+    print(f"rdcr: error: {error}", file=sys.stderr)
+    if as_json:
+        print(json.dumps({"error": {"code": error.code, "message": str(error)}}))
+    return error.exit_code
+
+
+def run(argv: Sequence[str] | None = None) -> int:
+    """Run one `rdcr` command line and return its exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    as_json = "--json" in argv
+    argv = [word for word in argv if word != "--json"]
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        args.json = as_json
+        handler: Handler | None = getattr(args, "handler", None)
+        if handler is None:
+            parser.print_help(sys.stderr)
+            return 2
+        result = handler(args)
+    except RdcrError as error:
+        return _emit_error(error, as_json)
+    except KeyboardInterrupt:
+        print("rdcr: interrupted", file=sys.stderr)
+        return 130
+    if as_json:
+        print(json.dumps(result.payload, default=_json_default, allow_nan=False))
+    elif result.text:
+        print(result.text)
+    return result.exit_code
+
+
+def main() -> None:
+    """Console-script entry point."""
+    sys.exit(run())

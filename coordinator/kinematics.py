@@ -1,0 +1,150 @@
+"""Kinematics of the translation-only cable robot, vectorized over batches of poses.
+
+Each pair i acts as one cable from its virtual pulley ``B_iv`` to the control point P:
+inverse kinematics is ``L_i = |B_iv - P|``, inverse velocity is ``dL/dt = M dP/dt`` with
+``M = -[unit(B_iv - P)^T]``, and forward kinematics is a sphere intersection (closed form for
+3 pairs, Gauss-Newton least squares for 4). Arrays: positions (N, 3), lengths (N, n).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from coordinator.errors import Refusal
+from coordinator.robot import Robot
+
+# Inconsistency tolerated between measured lengths and the model before FK refuses.
+DEFAULT_FK_TOLERANCE_M = 5e-3
+_GAUSS_NEWTON_ITERATIONS = 8
+
+
+class ForwardKinematicsError(Refusal):
+    """The lengths admit no position: the spheres miss each other, or a 4-pair fit is inconsistent."""
+
+    code = "no_forward_solution"
+
+
+@dataclass(frozen=True)
+class ForwardSolution:
+    """Positions from forward kinematics and how well the lengths agree with them."""
+
+    position_m: np.ndarray  # (N, 3)
+    residual_m: np.ndarray  # (N,) RMS of length residuals (0 for an exact 3-pair solution)
+
+
+def _as_points(positions_m: np.ndarray) -> np.ndarray:
+    points = np.asarray(positions_m, dtype=float)
+    return points.reshape(-1, 3)
+
+
+def inverse_kinematics(robot: Robot, positions_m: np.ndarray) -> np.ndarray:
+    """Pair lengths (N, n) in metres for control-point positions (N, 3) or (3,)."""
+    points = _as_points(positions_m)
+    return np.linalg.norm(robot.virtual_pulleys_m[None, :, :] - points[:, None, :], axis=2)
+
+
+def jacobian(robot: Robot, positions_m: np.ndarray) -> np.ndarray:
+    """The inverse-velocity matrices M (N, n, 3): ``dL/dt = M @ dP/dt``."""
+    points = _as_points(positions_m)
+    towards_pulley = robot.virtual_pulleys_m[None, :, :] - points[:, None, :]
+    return -towards_pulley / np.linalg.norm(towards_pulley, axis=2, keepdims=True)
+
+
+def cable_rates(robot: Robot, positions_m: np.ndarray, velocities_mps: np.ndarray) -> np.ndarray:
+    """Pair length rates (N, n) in m/s for positions and velocities (N, 3)."""
+    velocities = _as_points(velocities_mps)
+    return np.einsum("nij,nj->ni", jacobian(robot, positions_m), velocities)
+
+
+def trilaterate(
+    centres_m: np.ndarray, radii_m: np.ndarray, root: str = "lower"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Intersect three spheres per row, closed form; never raises.
+
+    ``centres_m`` (N, 3, 3) or (3, 3), ``radii_m`` (N, 3) or (3,). ``root`` picks the intersection
+    with the lower or upper world z. Returns ``(points (N, 3), miss_m (N,))`` where ``miss_m`` is 0
+    when the spheres meet, else how much the radii fall short of meeting at the radical centre
+    (the point returned in that case).
+    """
+    if root not in ("lower", "upper"):
+        raise ValueError(f"root must be 'lower' or 'upper', got {root!r}")
+    centres = np.asarray(centres_m, dtype=float).reshape(-1, 3, 3)
+    radii = np.asarray(radii_m, dtype=float).reshape(-1, 3)
+    c1, c2, c3 = centres[:, 0], centres[:, 1], centres[:, 2]
+    r1, r2, r3 = radii[:, 0], radii[:, 1], radii[:, 2]
+    d12 = c2 - c1
+    d = np.linalg.norm(d12, axis=1)
+    ex = d12 / d[:, None]
+    d13 = c3 - c1
+    i = np.einsum("ij,ij->i", ex, d13)
+    ey_raw = d13 - i[:, None] * ex
+    j = np.linalg.norm(ey_raw, axis=1)
+    ey = ey_raw / j[:, None]
+    ez = np.cross(ex, ey)
+    x = (r1**2 - r2**2 + d**2) / (2 * d)
+    y = (r1**2 - r3**2 + i**2 + j**2) / (2 * j) - i * x / j
+    z_squared = r1**2 - x**2 - y**2
+    z = np.sqrt(np.maximum(z_squared, 0.0))
+    # Choose the sign of z along ez so that the root has the requested world height.
+    sign = np.where(ez[:, 2] >= 0, -1.0, 1.0) if root == "lower" else np.where(ez[:, 2] >= 0, 1.0, -1.0)
+    points = c1 + x[:, None] * ex + y[:, None] * ey + (sign * z)[:, None] * ez
+    # At the radical centre every sphere has the same power -z^2: distance_k = sqrt(r_k^2 - z^2).
+    shortfall = np.maximum(-z_squared, 0.0)
+    miss = np.max(np.sqrt(radii**2 + shortfall[:, None]) - radii, axis=1)
+    return points, miss
+
+
+def _gauss_newton(centres_m: np.ndarray, lengths_m: np.ndarray, start_m: np.ndarray) -> np.ndarray:
+    """Refine positions (N, 3) to the least-squares fit of |c_i - P| = L_i."""
+    points = start_m.copy()
+    for _ in range(_GAUSS_NEWTON_ITERATIONS):
+        offsets = points[:, None, :] - centres_m[None, :, :]  # (N, n, 3)
+        distances = np.linalg.norm(offsets, axis=2)
+        residuals = distances - lengths_m
+        jac = offsets / distances[:, :, None]
+        normal = np.einsum("nki,nkj->nij", jac, jac)
+        gradient = np.einsum("nki,nk->ni", jac, residuals)
+        points = points - np.linalg.solve(normal, gradient[:, :, None])[:, :, 0]
+    return points
+
+
+def forward_kinematics(
+    robot: Robot, lengths_m: np.ndarray, tolerance_m: float = DEFAULT_FK_TOLERANCE_M
+) -> ForwardSolution:
+    """Control-point positions for pair lengths (N, n) or (n,), in the robot's pair order.
+
+    3 pairs: the lower root of the three-sphere intersection. 4 pairs: least squares, refusing
+    lengths whose RMS residual exceeds ``tolerance_m``. Raises ForwardKinematicsError naming the
+    pose, the pairs and by how much they miss.
+    """
+    lengths = np.asarray(lengths_m, dtype=float).reshape(-1, robot.pair_count)
+    if not np.all(np.isfinite(lengths)):
+        raise ForwardKinematicsError("cable lengths must be finite numbers")
+    if np.any(lengths <= 0):
+        raise ForwardKinematicsError("cable lengths must be positive")
+    centres = robot.virtual_pulleys_m
+    first_three = np.broadcast_to(centres[:3], (len(lengths), 3, 3))
+    points, miss = trilaterate(first_three, lengths[:, :3])
+    if robot.pair_count == 3:
+        worst = int(np.argmax(miss))
+        if miss[worst] > tolerance_m:
+            pose = f"pose {worst + 1}: " if len(lengths) > 1 else ""
+            raise ForwardKinematicsError(
+                f"{pose}the spheres of {', '.join(robot.keys)} do not meet: they miss by "
+                f"{miss[worst] * 1e3:.1f} mm (lengths inconsistent with the model: a sensing or model error)"
+            )
+        return ForwardSolution(points, np.zeros(len(lengths)))
+    points = _gauss_newton(centres, lengths, points)
+    residuals = np.linalg.norm(centres[None, :, :] - points[:, None, :], axis=2) - lengths
+    rms = np.sqrt(np.mean(residuals**2, axis=1))
+    worst = int(np.argmax(rms))
+    if rms[worst] > tolerance_m:
+        pose = f"pose {worst + 1}: " if len(lengths) > 1 else ""
+        pair = robot.keys[int(np.argmax(np.abs(residuals[worst])))]
+        raise ForwardKinematicsError(
+            f"{pose}the {robot.pair_count} lengths are inconsistent: RMS residual {rms[worst] * 1e3:.1f} mm "
+            f"(tolerance {tolerance_m * 1e3:.1f} mm), largest at {pair}"
+        )
+    return ForwardSolution(points, rms)

@@ -1,0 +1,390 @@
+"""The robot description file: cable pairs, pulleys, attachments and the platform; load, validate, save.
+
+A robot file (TOML) describes one end-effector held by 3 or 4 parallel cable pairs. Each pair is
+driven by one winch on one truck. Pulleys are in the world frame (metres, z up); attachments are in
+the platform frame relative to the control point P. Because each pair is a parallelogram, both cables
+of a pair share one direction, and the pair is equivalent to a single cable from the *virtual pulley*
+``B_iv = B_ia - a_i`` to P. Pairs keep their file order everywhere.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from coordinator.errors import InputError
+
+GRAVITY_MPS2 = 9.80665
+DEFAULT_PARALLEL_TOLERANCE_M = 1e-3
+# Virtual pulleys closer than this to a common line make forward kinematics ill-posed.
+MIN_LAYOUT_SPREAD_M = 0.5
+
+
+@dataclass(frozen=True)
+class PolePrior:
+    """The crew's prior knowledge of one pole (used by calibration), each value with its sigma."""
+
+    base_m: tuple[float, float, float] | None = None
+    base_sigma_m: float | None = None
+    top_height_m: float | None = None
+    top_height_sigma_m: float | None = None
+    crossbar_length_m: float | None = None
+    crossbar_length_sigma_m: float | None = None
+    heading_deg: float | None = None
+    heading_sigma_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class Pair:
+    """One winch and its two parallel cables."""
+
+    truck: str
+    winch: str
+    pulleys_m: np.ndarray  # (2, 3) world frame, where each cable leaves its pulley
+    attachments_m: np.ndarray  # (2, 3) platform frame, relative to the control point
+    min_length_m: float | None = None
+    max_length_m: float | None = None
+    min_tension_n: float | None = None  # per cable
+    max_tension_n: float | None = None  # per cable
+    pole: PolePrior | None = None
+
+    @property
+    def key(self) -> str:
+        """The pair's name on the command line and in JSON: ``TRUCK/WINCH``."""
+        return f"{self.truck}/{self.winch}"
+
+    @property
+    def virtual_pulley_m(self) -> np.ndarray:
+        """The single pulley equivalent to the parallel pair (mean of ``B_ia - a_i``)."""
+        return (self.pulleys_m - self.attachments_m).mean(axis=0)
+
+
+@dataclass(frozen=True)
+class Platform:
+    """The end-effector's mass properties."""
+
+    mass_kg: float
+    com_m: np.ndarray  # (3,) platform frame, relative to the control point
+
+
+@dataclass(frozen=True)
+class Robot:
+    """A validated robot description."""
+
+    name: str
+    platform: Platform
+    pairs: tuple[Pair, ...]
+    parallel_tolerance_m: float = DEFAULT_PARALLEL_TOLERANCE_M
+    source: str = field(default="<memory>", compare=False)
+
+    @property
+    def pair_count(self) -> int:
+        """Number of cable pairs (3 or 4)."""
+        return len(self.pairs)
+
+    @property
+    def keys(self) -> list[str]:
+        """Pair names ``TRUCK/WINCH`` in file order."""
+        return [pair.key for pair in self.pairs]
+
+    @property
+    def virtual_pulleys_m(self) -> np.ndarray:
+        """(n, 3) virtual pulleys in file order."""
+        return np.array([pair.virtual_pulley_m for pair in self.pairs])
+
+    @property
+    def attachments_m(self) -> np.ndarray:
+        """(n, 2, 3) attachment points in file order."""
+        return np.array([pair.attachments_m for pair in self.pairs])
+
+    @property
+    def pulleys_m(self) -> np.ndarray:
+        """(n, 2, 3) pulley exit points in file order."""
+        return np.array([pair.pulleys_m for pair in self.pairs])
+
+    @property
+    def weight_n(self) -> float:
+        """The platform's weight in newtons."""
+        return self.platform.mass_kg * GRAVITY_MPS2
+
+    def tension_bounds_n(self, default_min_n: float = 0.0, default_max_n: float = math.inf) -> np.ndarray:
+        """(n, 2) per-cable [min, max] tension of each pair, the defaults filling unset values."""
+        return np.array(
+            [
+                [
+                    default_min_n if pair.min_tension_n is None else pair.min_tension_n,
+                    default_max_n if pair.max_tension_n is None else pair.max_tension_n,
+                ]
+                for pair in self.pairs
+            ]
+        )
+
+    def with_pulleys(self, pulleys_m: np.ndarray, name: str | None = None) -> Robot:
+        """A copy with new (n, 2, 3) pulley positions (e.g. after calibration), re-validated."""
+        data = robot_to_dict(self)
+        for pair_data, pulleys in zip(data["pair"], np.asarray(pulleys_m, dtype=float), strict=True):
+            pair_data["pulleys_m"] = pulleys.tolist()
+        if name is not None:
+            data["name"] = name
+        return parse_robot(data, source=self.source)
+
+    def with_mass(self, mass_kg: float) -> Robot:
+        """A copy with another platform mass (e.g. with or without a daughter robot)."""
+        data = robot_to_dict(self)
+        data["platform"]["mass_kg"] = float(mass_kg)
+        return parse_robot(data, source=self.source)
+
+    def model_hash(self) -> str:
+        """SHA-256 (hex) of the canonical JSON of the model: names the exact geometry a plan used."""
+        canonical = json.dumps(robot_to_dict(self), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+# ----------------------------------------------------------------------------------------- parsing
+
+
+def _where(source: str, context: str) -> str:
+    return f"{source}: {context}" if context else source
+
+
+def _require(table: Mapping[str, Any], key: str, source: str, context: str) -> Any:
+    if key not in table:
+        raise InputError(f"{_where(source, context)}: missing field '{key}'")
+    return table[key]
+
+
+def _number(value: Any, source: str, context: str, *, positive: bool = False, minimum: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputError(f"{_where(source, context)}: expected a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise InputError(f"{_where(source, context)}: not a finite number ({value!r})")
+    if positive and number <= 0:
+        raise InputError(f"{_where(source, context)}: must be > 0, got {number}")
+    if minimum is not None and number < minimum:
+        raise InputError(f"{_where(source, context)}: must be >= {minimum}, got {number}")
+    return number
+
+
+def _vector(value: Any, source: str, context: str) -> np.ndarray:
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        raise InputError(f"{_where(source, context)}: expected [x, y, z], got {value!r}")
+    return np.array([_number(v, source, f"{context}[{k}]") for k, v in enumerate(value)])
+
+
+def _vector_pair(value: Any, source: str, context: str) -> np.ndarray:
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise InputError(f"{_where(source, context)}: expected two points [[x, y, z], [x, y, z]], got {value!r}")
+    return np.array([_vector(v, source, f"{context}[{k}]") for k, v in enumerate(value)])
+
+
+def _name(value: Any, source: str, context: str) -> str:
+    if not isinstance(value, str) or not value or "/" in value or value.strip() != value:
+        raise InputError(f"{_where(source, context)}: expected a non-empty name without '/' or spaces, got {value!r}")
+    return value
+
+
+def _optional_number(table: Mapping[str, Any], key: str, source: str, context: str, **kw: Any) -> float | None:
+    if key not in table:
+        return None
+    return _number(table[key], source, f"{context}.{key}", **kw)
+
+
+_POLE_FIELDS = {
+    "base_m",
+    "base_sigma_m",
+    "top_height_m",
+    "top_height_sigma_m",
+    "crossbar_length_m",
+    "crossbar_length_sigma_m",
+    "heading_deg",
+    "heading_sigma_deg",
+}
+
+
+def _parse_pole(table: Any, source: str, context: str) -> PolePrior:
+    if not isinstance(table, Mapping):
+        raise InputError(f"{_where(source, context)}: expected a table")
+    unknown = set(table) - _POLE_FIELDS
+    if unknown:
+        raise InputError(f"{_where(source, context)}: unknown field(s) {sorted(unknown)}")
+    base = _vector(table["base_m"], source, f"{context}.base_m") if "base_m" in table else None
+    values: dict[str, Any] = {"base_m": None if base is None else tuple(float(v) for v in base)}
+    for key in _POLE_FIELDS - {"base_m"}:
+        values[key] = _optional_number(table, key, source, context, positive=key.endswith("sigma_m") or
+                                       key.endswith("sigma_deg") or key == "crossbar_length_m")
+    return PolePrior(**values)
+
+
+_PAIR_FIELDS = {
+    "truck",
+    "winch",
+    "pulleys_m",
+    "attachments_m",
+    "min_length_m",
+    "max_length_m",
+    "min_tension_n",
+    "max_tension_n",
+    "pole",
+}
+
+
+def _parse_pair(index: int, table: Any, source: str, tolerance_m: float) -> Pair:
+    context = f"pair {index + 1}"
+    if not isinstance(table, Mapping):
+        raise InputError(f"{_where(source, context)}: expected a [[pair]] table")
+    truck = _name(_require(table, "truck", source, context), source, f"{context}.truck")
+    winch = _name(_require(table, "winch", source, context), source, f"{context}.winch")
+    context = f"pair {index + 1} ({truck}/{winch})"
+    unknown = set(table) - _PAIR_FIELDS
+    if unknown:
+        raise InputError(f"{_where(source, context)}: unknown field(s) {sorted(unknown)}")
+    pulleys = _vector_pair(_require(table, "pulleys_m", source, context), source, f"{context}.pulleys_m")
+    attachments = _vector_pair(
+        _require(table, "attachments_m", source, context), source, f"{context}.attachments_m"
+    )
+    spacing_m = float(np.linalg.norm(attachments[0] - attachments[1]))
+    if spacing_m < 1e-3:
+        raise InputError(
+            f"{_where(source, context)}: the two attachments coincide; a pair needs spaced cables to hold moments"
+        )
+    mismatch_m = float(np.linalg.norm((pulleys[1] - pulleys[0]) - (attachments[1] - attachments[0])))
+    if mismatch_m > tolerance_m:
+        raise InputError(
+            f"{_where(source, context)}: not a parallelogram: the pulley vector differs from the attachment "
+            f"vector by {mismatch_m * 1e3:.1f} mm (tolerance {tolerance_m * 1e3:.1f} mm); "
+            "the platform would rotate"
+        )
+    min_length = _optional_number(table, "min_length_m", source, context, minimum=0.0)
+    max_length = _optional_number(table, "max_length_m", source, context, positive=True)
+    if min_length is not None and max_length is not None and min_length >= max_length:
+        raise InputError(f"{_where(source, context)}: min_length_m ({min_length}) must be < max_length_m ({max_length})")
+    min_tension = _optional_number(table, "min_tension_n", source, context, minimum=0.0)
+    max_tension = _optional_number(table, "max_tension_n", source, context, positive=True)
+    if min_tension is not None and max_tension is not None and min_tension >= max_tension:
+        raise InputError(
+            f"{_where(source, context)}: min_tension_n ({min_tension}) must be < max_tension_n ({max_tension})"
+        )
+    pole = _parse_pole(table["pole"], source, f"{context}.pole") if "pole" in table else None
+    return Pair(truck, winch, pulleys, attachments, min_length, max_length, min_tension, max_tension, pole)
+
+
+def _check_layout(pairs: list[Pair], source: str) -> None:
+    keys = [pair.key for pair in pairs]
+    for index, key in enumerate(keys):
+        if key in keys[:index]:
+            raise InputError(f"{source}: pair {index + 1}: duplicate truck/winch '{key}'")
+    centres = np.array([pair.virtual_pulley_m for pair in pairs])
+    for i in range(len(centres)):
+        for j in range(i + 1, len(centres)):
+            if np.linalg.norm(centres[i] - centres[j]) < MIN_LAYOUT_SPREAD_M:
+                raise InputError(
+                    f"{source}: degenerate layout: the virtual pulleys of {keys[i]} and {keys[j]} coincide"
+                )
+    # Collinearity: the spread of the virtual pulleys off their best-fit line.
+    centred = centres - centres.mean(axis=0)
+    singular = np.linalg.svd(centred, compute_uv=False)
+    off_line_m = singular[1] / math.sqrt(len(centres))
+    if off_line_m < MIN_LAYOUT_SPREAD_M:
+        raise InputError(
+            f"{source}: degenerate layout: the virtual pulleys are (nearly) collinear "
+            f"(RMS {off_line_m:.3f} m off their common line); forward kinematics would be ill-posed"
+        )
+
+
+def parse_robot(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
+    """Validate a robot description given as parsed TOML; raise InputError naming the bad field."""
+    unknown = set(data) - {"name", "platform", "pair", "parallel_tolerance_m"}
+    if unknown:
+        raise InputError(f"{source}: unknown top-level field(s) {sorted(unknown)}")
+    name = _require(data, "name", source, "")
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{source}: 'name' must be a non-empty string")
+    tolerance = DEFAULT_PARALLEL_TOLERANCE_M
+    if "parallel_tolerance_m" in data:
+        tolerance = _number(data["parallel_tolerance_m"], source, "parallel_tolerance_m", positive=True)
+    platform_table = _require(data, "platform", source, "")
+    if not isinstance(platform_table, Mapping):
+        raise InputError(f"{source}: [platform] must be a table")
+    mass = _number(_require(platform_table, "mass_kg", source, "platform"), source, "platform.mass_kg", positive=True)
+    com = _vector(platform_table.get("com_m", [0.0, 0.0, 0.0]), source, "platform.com_m")
+    pair_tables = _require(data, "pair", source, "")
+    if not isinstance(pair_tables, list) or not 3 <= len(pair_tables) <= 4:
+        count = len(pair_tables) if isinstance(pair_tables, list) else "no"
+        raise InputError(f"{source}: a robot needs 3 or 4 [[pair]] tables, found {count}")
+    pairs = [_parse_pair(i, table, source, tolerance) for i, table in enumerate(pair_tables)]
+    _check_layout(pairs, source)
+    return Robot(name, Platform(mass, com), tuple(pairs), tolerance, source)
+
+
+def load_robot(path: str | Path) -> Robot:
+    """Read and validate a robot file; every problem is an InputError naming the file and field."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise InputError(f"cannot read robot file {path}: {error.strerror or error}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path}: not valid TOML: {error}") from None
+    return parse_robot(data, source=str(path))
+
+
+# ----------------------------------------------------------------------------------------- saving
+
+
+def _pole_to_dict(pole: PolePrior) -> dict[str, Any]:
+    values = {key: getattr(pole, key) for key in sorted(_POLE_FIELDS)}
+    if values["base_m"] is not None:
+        values["base_m"] = list(values["base_m"])
+    return {key: value for key, value in values.items() if value is not None}
+
+
+def robot_to_dict(robot: Robot) -> dict[str, Any]:
+    """The robot as plain data in the file's schema (round-trips through ``parse_robot``)."""
+    pairs = []
+    for pair in robot.pairs:
+        entry: dict[str, Any] = {
+            "truck": pair.truck,
+            "winch": pair.winch,
+            "pulleys_m": pair.pulleys_m.tolist(),
+            "attachments_m": pair.attachments_m.tolist(),
+        }
+        for key in ("min_length_m", "max_length_m", "min_tension_n", "max_tension_n"):
+            if getattr(pair, key) is not None:
+                entry[key] = getattr(pair, key)
+        if pair.pole is not None:
+            entry["pole"] = _pole_to_dict(pair.pole)
+        pairs.append(entry)
+    data: dict[str, Any] = {
+        "name": robot.name,
+        "platform": {"mass_kg": robot.platform.mass_kg, "com_m": robot.platform.com_m.tolist()},
+        "pair": pairs,
+    }
+    if robot.parallel_tolerance_m != DEFAULT_PARALLEL_TOLERANCE_M:
+        data["parallel_tolerance_m"] = robot.parallel_tolerance_m
+    return data
+
+
+def save_robot(robot: Robot, path: str | Path, *, overwrite: bool = False, header: str = "") -> Path:
+    """Write a robot file; refuse to replace an existing file unless ``overwrite`` is set."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise InputError(f"{path} exists; refusing to overwrite it (choose another output or pass --force)")
+    text = tomli_w.dumps(robot_to_dict(robot))
+    if header:
+        text = "".join(f"# {line}\n" for line in header.splitlines()) + text
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
