@@ -267,7 +267,9 @@ def _parse_pair(index: int, table: Any, source: str, tolerance_m: float) -> Pair
     min_length = _optional_number(table, "min_length_m", source, context, minimum=0.0)
     max_length = _optional_number(table, "max_length_m", source, context, positive=True)
     if min_length is not None and max_length is not None and min_length >= max_length:
-        raise InputError(f"{_where(source, context)}: min_length_m ({min_length}) must be < max_length_m ({max_length})")
+        raise InputError(
+            f"{_where(source, context)}: min_length_m ({min_length}) must be < max_length_m ({max_length})"
+        )
     min_tension = _optional_number(table, "min_tension_n", source, context, minimum=0.0)
     max_tension = _optional_number(table, "max_tension_n", source, context, positive=True)
     if min_tension is not None and max_tension is not None and min_tension >= max_tension:
