@@ -1,0 +1,143 @@
+"""A loopback TCP proxy that can cut, delay or freeze a link while both ends stay alive.
+
+Stands between the coordinator and a truck's Zenoh session to play a radio drop: ``cut`` closes
+every connection and refuses new ones (the peers see the link go away), ``freeze`` keeps the
+sockets open but stops forwarding bytes (the peers only notice when their lease expires), ``delay``
+holds every chunk for a fixed time before forwarding it. ``restore`` returns to normal.
+Binds 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import select
+import socket
+import threading
+import time
+
+_CHUNK_BYTES = 65536
+_POLL_S = 0.02
+
+
+class LinkMode(enum.Enum):
+    """What the proxy does with traffic."""
+
+    PASS = "pass"
+    DELAY = "delay"
+    FREEZE = "freeze"
+    CUT = "cut"
+
+
+class LinkProxy:
+    """Forwards ``127.0.0.1:listen_port`` to ``127.0.0.1:target_port`` under a switchable mode."""
+
+    def __init__(self, target_port: int, listen_port: int = 0, host: str = "127.0.0.1") -> None:
+        self._target = (host, target_port)
+        self._server = socket.create_server((host, listen_port))
+        self._server.settimeout(_POLL_S)
+        self.port: int = self._server.getsockname()[1]
+        self._mode = LinkMode.PASS
+        self._delay_s = 0.0
+        self._lock = threading.Lock()
+        self._connections: list[tuple[socket.socket, socket.socket]] = []
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._accept_loop, name="link-proxy", daemon=True)
+        self._thread.start()
+
+    @property
+    def endpoint(self) -> str:
+        """The Zenoh endpoint that reaches the target through this proxy."""
+        return f"tcp/127.0.0.1:{self.port}"
+
+    @property
+    def mode(self) -> LinkMode:
+        """The current mode."""
+        return self._mode
+
+    def cut(self) -> None:
+        """Close every connection and refuse new ones."""
+        with self._lock:
+            self._mode = LinkMode.CUT
+            connections, self._connections = self._connections, []
+        for pair in connections:
+            for sock in pair:
+                _close(sock)
+
+    def freeze(self) -> None:
+        """Stop forwarding bytes but keep the connections open."""
+        self._mode = LinkMode.FREEZE
+
+    def delay(self, delay_s: float) -> None:
+        """Forward every chunk ``delay_s`` late."""
+        self._delay_s = delay_s
+        self._mode = LinkMode.DELAY
+
+    def restore(self) -> None:
+        """Forward normally again."""
+        self._mode = LinkMode.PASS
+
+    def close(self) -> None:
+        """Stop the proxy and close everything."""
+        self._stopping.set()
+        self.cut()
+        self._thread.join(timeout=2.0)
+        _close(self._server)
+
+    def __enter__(self) -> LinkProxy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _accept_loop(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                client, _ = self._server.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            if self._mode is LinkMode.CUT:
+                _close(client)
+                continue
+            try:
+                upstream = socket.create_connection(self._target, timeout=1.0)
+            except OSError:
+                _close(client)
+                continue
+            with self._lock:
+                self._connections.append((client, upstream))
+            for source, sink in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pump, args=(source, sink), daemon=True).start()
+
+    def _pump(self, source: socket.socket, sink: socket.socket) -> None:
+        held = bytearray()  # read but not yet forwarded (kept across a freeze)
+        while not self._stopping.is_set():
+            if self._mode is LinkMode.FREEZE:
+                time.sleep(_POLL_S)
+                continue
+            try:
+                if held:
+                    sink.sendall(held)
+                    held.clear()
+                readable, _, _ = select.select([source], [], [], _POLL_S)
+                if not readable:
+                    continue
+                data = source.recv(_CHUNK_BYTES)
+            except (OSError, ValueError):
+                break
+            if not data:
+                break
+            held += data
+            if self._mode is LinkMode.DELAY:
+                time.sleep(self._delay_s)
+        _close(source)
+        _close(sink)
+
+
+def _close(sock: socket.socket) -> None:
+    with contextlib.suppress(OSError):
+        sock.shutdown(socket.SHUT_RDWR)
+    with contextlib.suppress(OSError):
+        sock.close()
