@@ -1,0 +1,364 @@
+"""The wire protocol: message round trips, key files, signing and the command verifier's rejections."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import msgspec
+import pytest
+
+from firmware_host import protocol as p
+from firmware_host.keys import KeyFileError, Keyring, generate_key_file, load_keyring
+
+SITE = "site-a"
+HASH = "0123456789abcdef" * 4
+KEY = p.truck_key(SITE, "t1", "command")
+
+
+class ManualClock:
+    """A clock the test sets by hand."""
+
+    def __init__(self, now_s: float = 1000.0) -> None:
+        self.now_s = now_s
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def keyring(*ids: str) -> Keyring:
+    ids = ids or ("k1",)
+    return Keyring({key_id: bytes([n + 1]) * 32 for n, key_id in enumerate(ids)}, ids[0])
+
+
+def chunk(**changes) -> p.TrajectoryChunk:
+    fields = dict(move_id="m1", winch="w1", robot_hash=HASH, index=0, t0_s=1000.0, step_s=0.01,
+                  lengths_m=[10.0, 10.001, 10.002], rates_mps=[0.1, 0.1, 0.1])
+    return p.TrajectoryChunk(**(fields | changes))
+
+
+EVERY_MESSAGE = [
+    chunk(final=True),
+    p.Authority(move_id="m1", until_s=1001.5, ramp_s=0.8),
+    p.Stop(move_id="m1", reason="operator"),
+    p.EStop(reason="button"),
+    p.Reset(winch="w1"),
+    p.Jog(winch="w1", rate_mps=-0.05, until_s=1000.5),
+    p.Home(winch="w1", length_m=12.5),
+    p.SetModel(robot_hash=HASH),
+    p.Presence(truck="t1", winches=[p.WinchLimits("w1", 1.0, 80.0, 0.5, 1.0, 20.0, 4000.0)], robot_hash=HASH),
+    p.Telemetry(truck="t1", winches=[p.WinchTelemetry("w1", 10.0, 0.1, 350.0, "operation_enabled", True, "", 1001.0)],
+                move_id="m1"),
+    p.Fault(truck="t1", winch="w1", code="following_error", message="following error 12 mm"),
+    p.ClockRequest(t1_s=5.0),
+    p.ClockReply(t1_s=5.0, t2_s=5.1, t3_s=5.2),
+    p.Estimate(position_m=(1.0, 2.0, 3.0), velocity_mps=(0.0, 0.0, 0.1), residual_m=0.001,
+               pairs=["t1/w1", "t2/w1", "t3/w1"], pair_tension_n=[200.0, 210.0, 190.0]),
+    p.MoveRequest(target_m=(0.0, 0.0, 5.0), speed_mps=0.5),
+    p.PathRequest(waypoints_m=[(0.0, 0.0, 5.0), (1.0, 0.0, 5.0)]),
+    p.StopRequest(reason="operator"),
+    p.EStopRequest(),
+    p.ResetRequest(truck="t1"),
+    p.StatusRequest(),
+    p.JogRequest(truck="t1", winch="w1", rate_mps=0.02, duration_s=1.0),
+    p.HomeRequest(truck="t1", winch="w1", length_m=12.0),
+    p.OperatorReply(ok=False, code="refused", message="outside the workspace", data={"at_m": 1.25}),
+]
+
+
+@pytest.mark.parametrize("body", EVERY_MESSAGE, ids=lambda body: type(body).__name__)
+def test_every_message_round_trips(body):
+    outbox = p.Outbox("coordinator", keyring=keyring(), clock=ManualClock(1000.0))
+    message = p.unpack(outbox.pack(KEY, body), KEY)
+    assert message.body == body
+    assert message.header.version == p.PROTOCOL_VERSION
+    assert message.header.sender == "coordinator"
+    assert message.header.seq == 1
+    assert message.header.time_s == 1000.0
+    assert p.to_builtins(body)["type"] == body.__struct_config__.tag
+
+
+def test_every_command_is_accepted_by_the_verifier():
+    clock = ManualClock()
+    outbox = p.Outbox("coordinator", keyring=keyring(), clock=clock)
+    verifier = p.CommandVerifier(keyring(), clock=clock)
+    commands = [body for body in EVERY_MESSAGE if body.signed]
+    assert len(commands) == len(p.Command.__args__)
+    for body in commands:
+        verdict = verifier.verify(outbox.pack(KEY, body), KEY)
+        assert verdict.accepted, verdict
+        assert verdict.message.body == body and verdict.message.key_id == "k1"
+    assert verifier.counts[p.Reason.ACCEPTED] == len(commands) and verifier.rejected == 0
+
+
+def test_header_sequence_increases_and_epoch_is_per_outbox():
+    first, second = p.Outbox("c"), p.Outbox("c")
+    seqs = [p.unpack(first.pack(KEY, p.StatusRequest()), KEY).header.seq for _ in range(3)]
+    assert seqs == [1, 2, 3]
+    assert first.epoch != second.epoch and 0 <= first.epoch < 2**53
+
+
+def test_commands_cannot_be_packed_unsigned():
+    with pytest.raises(p.ProtocolError, match="must be signed"):
+        p.Outbox("c").pack(KEY, p.EStop())
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_values_are_refused_when_building(bad):
+    with pytest.raises(ValueError, match=r"rates_mps\[1\] is not a finite number"):
+        chunk(rates_mps=[0.1, bad, 0.1])
+    with pytest.raises(ValueError, match="tension_n is not a finite number"):
+        p.Telemetry(truck="t1", winches=[p.WinchTelemetry("w1", 1.0, 0.0, bad, "x", True)])
+
+
+def test_chunk_shape_is_checked():
+    with pytest.raises(ValueError, match="rates_mps has 2 samples"):
+        chunk(rates_mps=[0.1, 0.1])
+    with pytest.raises(ValueError, match=r"1\.\.10000 samples"):
+        chunk(lengths_m=[], rates_mps=[])
+    assert chunk().end_s == pytest.approx(1000.02)
+
+
+def test_key_expressions():
+    assert p.truck_key(SITE, "t1", "telemetry") == "rdcr/site-a/truck/t1/telemetry"
+    assert p.truck_key(SITE, "*", "presence") == "rdcr/site-a/truck/*/presence"
+    assert p.coordinator_request_key(SITE) == "rdcr/site-a/coordinator/request"
+    assert p.estimate_key(SITE) == "rdcr/site-a/estimate"
+    assert p.parse_truck_key("rdcr/site-a/truck/t2/clock") == ("site-a", "t2", "clock")
+    for bad in ("rdcr/site-a/truck/t2/other", "rdcr/site-a/t2/clock", "x"):
+        with pytest.raises(p.ProtocolError, match="not a truck key"):
+            p.parse_truck_key(bad)
+    with pytest.raises(p.ProtocolError, match="truck 'a/b'"):
+        p.truck_key(SITE, "a/b", "command")
+    with pytest.raises(p.ProtocolError, match="site"):
+        p.coordinator_request_key("**")
+
+
+# ------------------------------------------------------------------------------------ verifier
+
+
+class Rig:
+    """An outbox and a verifier sharing one manual clock and key."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.clock = ManualClock()
+        self.ring = keyring("k1", "k0")
+        self.outbox = p.Outbox("coordinator", keyring=self.ring, clock=self.clock)
+        self.verifier = p.CommandVerifier(self.ring, clock=self.clock, window_s=window_s)
+
+    def send(self, body=None, key=KEY, **kw) -> bytes:
+        return self.outbox.pack(key, body if body is not None else p.EStop(), **kw)
+
+    def check(self, payload, reason: str, key: str = KEY) -> p.Verdict:
+        before = self.verifier.counts[reason]
+        verdict = self.verifier.verify(payload, key)
+        assert not verdict.accepted and verdict.reason == reason, verdict
+        assert verdict.message is None and verdict.detail
+        assert self.verifier.counts[reason] == before + 1
+        return verdict
+
+
+def envelope_of(payload: bytes) -> p.Envelope:
+    return msgspec.msgpack.decode(payload, type=p.Envelope)
+
+
+def repack(envelope: p.Envelope, **changes) -> bytes:
+    fields = {"header": envelope.header, "body": envelope.body, "auth": envelope.auth} | changes
+    return msgspec.msgpack.encode(p.Envelope(**fields))
+
+
+def flip_bit(data: bytes, index: int) -> bytes:
+    changed = bytearray(data)
+    changed[index] ^= 0x01
+    return bytes(changed)
+
+
+def test_unsigned_command_rejected():
+    rig = Rig()
+    unsigned = p.Outbox("coordinator", clock=rig.clock).pack(KEY, p.StatusRequest())
+    rig.check(unsigned, p.Reason.UNSIGNED)
+    rig.check(repack(envelope_of(rig.send()), auth=None), p.Reason.UNSIGNED)
+
+
+@pytest.mark.parametrize("part", ["body", "header"])
+def test_bit_flip_in_payload_or_header_rejected(part):
+    rig = Rig()
+    envelope = envelope_of(rig.send(chunk()))
+    raw = bytes(getattr(envelope, part))
+    for index in (len(raw) // 2, len(raw) - 1):
+        rig.check(repack(envelope, **{part: msgspec.Raw(flip_bit(raw, index))}), p.Reason.BAD_MAC)
+
+
+def test_command_replayed_to_another_truck_rejected():
+    rig = Rig()
+    rig.check(rig.send(), p.Reason.BAD_MAC, key=p.truck_key(SITE, "t2", "command"))
+
+
+def test_forged_mac_and_wrong_key_rejected():
+    rig = Rig()
+    envelope = envelope_of(rig.send())
+    rig.check(repack(envelope, auth=p.Auth("k1", flip_bit(envelope.auth.mac, 0))), p.Reason.BAD_MAC)
+    rig.check(repack(envelope, auth=p.Auth("k1", b"short")), p.Reason.BAD_MAC)
+    # Signed with a key the truck does not have, under an id it has.
+    impostor = p.Outbox("coordinator", keyring=Keyring({"k1": b"\x55" * 32}, "k1"), clock=rig.clock)
+    rig.check(impostor.pack(KEY, p.EStop()), p.Reason.BAD_MAC)
+    rig.check(repack(envelope, auth=p.Auth("k9", envelope.auth.mac)), p.Reason.UNKNOWN_KEY)
+    # The truck's other key id, with the mac of the first: the key id is covered too.
+    rig.check(repack(envelope, auth=p.Auth("k0", envelope.auth.mac)), p.Reason.BAD_MAC)
+
+
+def test_rotated_key_accepted():
+    rig = Rig()
+    old = p.Outbox("coordinator", keyring=Keyring(rig.ring.keys, "k0"), clock=rig.clock)
+    verdict = rig.verifier.verify(old.pack(KEY, p.EStop()), KEY)
+    assert verdict.accepted and verdict.message.key_id == "k0"
+
+
+def test_stale_and_future_commands_rejected():
+    rig = Rig(window_s=2.0)
+    rig.check(rig.send(time_s=rig.clock.now_s - 2.5), p.Reason.STALE)
+    rig.check(rig.send(time_s=rig.clock.now_s + 2.5), p.Reason.STALE)
+    assert rig.verifier.verify(rig.send(time_s=rig.clock.now_s - 1.9), KEY).accepted
+    payload = rig.send()
+    rig.clock.now_s += 3.0  # delivered late
+    rig.check(payload, p.Reason.STALE)
+
+
+def test_replayed_and_reordered_commands_rejected():
+    rig = Rig()
+    first, second = rig.send(), rig.send()
+    assert rig.verifier.verify(second, KEY).accepted
+    rig.check(second, p.Reason.REPLAYED)
+    rig.check(first, p.Reason.REPLAYED)  # older seq of the same epoch
+
+
+def test_older_epoch_rejected_after_restart():
+    rig = Rig()
+    before_restart = [rig.send(), rig.send()]
+    assert rig.verifier.verify(before_restart[0], KEY).accepted
+    restarted = p.Outbox("coordinator", keyring=rig.ring, clock=rig.clock)
+    assert rig.verifier.verify(restarted.pack(KEY, p.EStop()), KEY).accepted  # a new epoch, seq back to 1
+    rig.check(before_restart[1], p.Reason.OLD_EPOCH)
+    assert rig.verifier.verify(restarted.pack(KEY, p.EStop()), KEY).accepted
+
+
+def test_senders_are_tracked_separately():
+    rig = Rig()
+    other = p.Outbox("operator-gui", keyring=rig.ring, clock=rig.clock)
+    assert rig.verifier.verify(rig.send(), KEY).accepted
+    assert rig.verifier.verify(other.pack(KEY, p.EStop()), KEY).accepted
+
+
+@pytest.mark.parametrize("payload", [b"", b"\xc1", b"junk", msgspec.msgpack.encode([1, 2]), 12, None])
+def test_malformed_bytes_rejected(payload):
+    Rig().check(payload, p.Reason.MALFORMED)
+
+
+def signed_raw_body(rig: Rig, body_builtins: dict, header: p.Header | None = None) -> bytes:
+    """A correctly signed envelope around arbitrary body data (what a buggy or hostile signer could send)."""
+    header = header or p.Header(p.PROTOCOL_VERSION, "coordinator", 7, 1, rig.clock())
+    header_bytes, body_bytes = msgspec.msgpack.encode(header), msgspec.msgpack.encode(body_builtins)
+    mac = p.compute_mac(rig.ring.active_key, KEY, "k1", header_bytes, body_bytes)
+    return msgspec.msgpack.encode(p.Envelope(msgspec.Raw(header_bytes), msgspec.Raw(body_bytes), p.Auth("k1", mac)))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_signed_nan_field_rejected(bad):
+    rig = Rig()
+    body = p.to_builtins(chunk())
+    body["lengths_m"][1] = bad
+    verdict = rig.check(signed_raw_body(rig, body), p.Reason.MALFORMED)
+    assert "lengths_m[1]" in verdict.detail and "finite" in verdict.detail
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"type": "nonsense"}, {"step_s": -0.01}, {"robot_hash": "xyz"}, {"rates_mps": [0.0]}, {"winch": "a/b"}],
+)
+def test_signed_invalid_fields_rejected(change):
+    rig = Rig()
+    rig.check(signed_raw_body(rig, p.to_builtins(chunk()) | change), p.Reason.MALFORMED)
+
+
+def test_wrong_version_and_wrong_type_rejected():
+    rig = Rig()
+    header = p.Header(p.PROTOCOL_VERSION + 1, "coordinator", 7, 1, rig.clock())
+    rig.check(signed_raw_body(rig, p.to_builtins(p.EStop()), header), p.Reason.WRONG_VERSION)
+    rig.check(rig.send(p.StatusRequest()), p.Reason.WRONG_TYPE)
+
+
+def test_verifier_accepts_zenoh_bytes_and_counts_every_outcome():
+    import zenoh
+
+    rig = Rig()
+    assert rig.verifier.verify(zenoh.ZBytes(rig.send()), KEY).accepted
+    rig.check(b"junk", p.Reason.MALFORMED)
+    assert rig.verifier.rejected == 1 and rig.verifier.counts[p.Reason.ACCEPTED] == 1
+
+
+def test_unpack_reports_reasons():
+    with pytest.raises(p.ProtocolError) as error:
+        p.unpack(b"junk", KEY)
+    assert error.value.reason == p.Reason.MALFORMED
+    outbox = p.Outbox("t1")
+    with pytest.raises(p.ProtocolError) as error:
+        p.unpack(outbox.pack(KEY, p.StatusRequest()), KEY, expected=p.TruckReport)
+    assert error.value.reason == p.Reason.WRONG_TYPE
+
+
+# ------------------------------------------------------------------------------------ key files
+
+
+def test_key_file_generate_and_load(tmp_path):
+    path = tmp_path / "site.keys"
+    created = generate_key_file(path, "2026-12a")
+    assert path.stat().st_mode & 0o777 == 0o600
+    loaded = load_keyring(path)
+    assert loaded.active_id == "2026-12a" and loaded.active_key == created.active_key
+    assert created.active_key.hex() not in repr(loaded)
+    with pytest.raises(KeyFileError, match="exists"):
+        generate_key_file(path, "other")
+
+
+def test_key_file_with_several_keys(tmp_path):
+    path = tmp_path / "site.keys"
+    path.write_text(f'active = "new"\n[keys]\nold = "{"11" * 32}"\nnew = "{"22" * 40}"\n')
+    path.chmod(0o600)
+    ring = load_keyring(path)
+    assert set(ring.keys) == {"old", "new"} and ring.active_key == bytes.fromhex("22" * 40)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('[keys]\nk = "abcd"\n', "2 bytes; at least 32"),
+        ('[keys]\nk = "zz"\n', "keys.k: not a hex string"),
+        ("[keys]\n", "missing \\[keys\\]"),
+        (f'[keys]\na = "{"11" * 32}"\nb = "{"11" * 32}"\n', "missing field 'active'"),
+        (f'active = "c"\n[keys]\na = "{"11" * 32}"\n', "active key id 'c' is not among"),
+        ("keys = [", "not valid TOML"),
+        (f'extra = 1\n[keys]\na = "{"11" * 32}"\n', "unknown field"),
+        (f'[keys]\n"bad id!" = "{"11" * 32}"\n', "key id 'bad id!'"),
+    ],
+)
+def test_key_file_errors(tmp_path, text, message):
+    path = tmp_path / "site.keys"
+    path.write_text(text)
+    path.chmod(0o600)
+    with pytest.raises(KeyFileError, match=message) as error:
+        load_keyring(path)
+    assert str(path) in str(error.value)
+
+
+def test_missing_key_file(tmp_path):
+    with pytest.raises(KeyFileError, match="not found"):
+        load_keyring(tmp_path / "absent.keys")
+
+
+def test_key_file_readable_by_others_warns(tmp_path, caplog):
+    path = tmp_path / "site.keys"
+    generate_key_file(path, "k1")
+    path.chmod(0o644)
+    with caplog.at_level(logging.WARNING, logger="firmware_host.keys"):
+        load_keyring(path)
+    assert "chmod 600" in caplog.text
