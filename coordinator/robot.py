@@ -31,7 +31,13 @@ MIN_LAYOUT_SPREAD_M = 0.5
 
 @dataclass(frozen=True)
 class PolePrior:
-    """The crew's prior knowledge of one pole (used by calibration), each value with its sigma."""
+    """The crew's prior knowledge of one pole (used by calibration), each value with its sigma.
+
+    ``base_m``: the pole's base (site frame; survey or GPS). ``top_height_m``: the pulleys' cable exit
+    height above the base (pole sensor or tape), or above z = 0 when no base is given. ``crossbar_length_m``:
+    distance between the two pulleys. ``heading_deg``: bearing of the crossbar from pulley 1 to pulley 2,
+    degrees clockwise from north (+y). A value without its sigma is refused when the file is read.
+    """
 
     base_m: tuple[float, float, float] | None = None
     base_sigma_m: float | None = None
@@ -210,6 +216,13 @@ _POLE_FIELDS = {
     "heading_sigma_deg",
 }
 
+_POLE_SIGMAS = {
+    "base_m": "base_sigma_m",
+    "top_height_m": "top_height_sigma_m",
+    "crossbar_length_m": "crossbar_length_sigma_m",
+    "heading_deg": "heading_sigma_deg",
+}
+
 
 def _parse_pole(table: Any, source: str, context: str) -> PolePrior:
     if not isinstance(table, Mapping):
@@ -222,6 +235,12 @@ def _parse_pole(table: Any, source: str, context: str) -> PolePrior:
     for key in _POLE_FIELDS - {"base_m"}:
         values[key] = _optional_number(table, key, source, context, positive=key.endswith("sigma_m") or
                                        key.endswith("sigma_deg") or key == "crossbar_length_m")
+    for value_key, sigma_key in _POLE_SIGMAS.items():
+        if (values[value_key] is None) != (values[sigma_key] is None):
+            given, missing = (value_key, sigma_key) if values[sigma_key] is None else (sigma_key, value_key)
+            raise InputError(f"{_where(source, context)}: '{given}' is given without '{missing}'")
+    if values["heading_deg"] is not None:
+        values["heading_deg"] %= 360.0
     return PolePrior(**values)
 
 

@@ -1,0 +1,425 @@
+"""Pole-top calibration from pair lengths read at ground points: the paper's three spheres, then better.
+
+Unknowns: each pair's virtual pulley ``V_i`` (the pole top is ``V_i + mean(a_i)``, the pulleys are
+``V_i + a_ia``) and each ground point's true position ``G_k``. Measurements, each with its sigma:
+
+* lengths ``L_ik = |V_i - G_k|`` (every pair at every point),
+* the survey of each mark ``g_k = G_k`` (errors in variables: the survey is a prior, not the truth),
+* the crew's pole priors (robot file ``pole`` tables): pole-top x, y from the base, z from the extension.
+
+Exactly 3 surveyed points and no priors is the paper's method: per pair, the upper root of three spheres.
+Otherwise the weighted least-squares (maximum-likelihood) fit of everything at once. Its covariance is
+the Cramer-Rao bound of the data at the estimate; the reported sigma is the bound scaled up by the
+a-posteriori variance factor when the residuals say the stated sigmas were optimistic. Unsurveyed
+poses (no ``position_m``) join with their position free: with 4 pairs each adds one redundant length
+(self-calibration). Each point's residual block gets a deletion test (outliers are named, not dropped).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.stats import chi2
+
+from coordinator.errors import Refusal
+from coordinator.kinematics import trilaterate
+from coordinator.measurements import GroundPoint, Measurements
+from coordinator.robot import Pair, Robot
+
+# False-alarm probability of the per-point outlier test (before the Bonferroni split over points).
+OUTLIER_FALSE_ALARM = 1e-3
+# Surveyed points whose off-line spread is below this fraction of their extent are "nearly collinear".
+COLLINEAR_RATIO = 0.1
+# Worse than this factor against well-spread points of the same count: "badly placed".
+PLACEMENT_INFLATION_WARNING = 1.5
+# Spheres of the three-point method may miss by this much (noise) before the lengths are refused.
+THREE_SPHERE_MISS_TOLERANCE_M = 0.05
+# Information matrices whose condition number exceeds this leave some coordinate undetermined.
+MAX_CONDITION = 1e12
+
+
+class CalibrationRefusal(Refusal):
+    """The data cannot determine the pole tops (too few points, degenerate placement, inconsistent lengths)."""
+
+    code = "calibration_refused"
+
+
+@dataclass(frozen=True)
+class PoleTopPrior:
+    """A pole-top prior per axis; sigma is inf on an axis the crew gave nothing for."""
+
+    mean_m: np.ndarray  # (3,)
+    sigma_m: np.ndarray  # (3,)
+
+
+def pole_top_prior(pair: Pair) -> PoleTopPrior | None:
+    """The pole-top prior implied by a pair's ``pole`` table (base x, y; base z + extension), if any."""
+    pole = pair.pole
+    if pole is None:
+        return None
+    mean, sigma = np.zeros(3), np.full(3, math.inf)
+    if pole.base_m is not None and pole.base_sigma_m is not None:
+        mean[:2], sigma[:2] = pole.base_m[:2], pole.base_sigma_m
+    if pole.top_height_m is not None and pole.top_height_sigma_m is not None:
+        if pole.base_m is not None and pole.base_sigma_m is not None:
+            mean[2] = pole.base_m[2] + pole.top_height_m
+            sigma[2] = math.hypot(pole.base_sigma_m, pole.top_height_sigma_m)
+        else:
+            mean[2], sigma[2] = pole.top_height_m, pole.top_height_sigma_m
+    return None if np.all(np.isinf(sigma)) else PoleTopPrior(mean, sigma)
+
+
+# ----------------------------------------------------------------------------------------- the model
+
+
+class GroundProblem:
+    """The whitened least-squares problem; parameters ``theta = [V (n*3), G (m*3)]``."""
+
+    def __init__(self, robot: Robot, points: list[GroundPoint], priors: list[PoleTopPrior | None]) -> None:
+        self.robot = robot
+        self.points = points
+        self.n, self.m = robot.pair_count, len(points)
+        self.pole_offset_m = robot.attachments_m.mean(axis=1)  # pole top = V + offset
+        self.lengths_m = np.array([[point.lengths_m[key] for key in robot.keys] for point in points])
+        self.length_sigma_m = np.array([point.length_sigma_m for point in points])
+        self.surveyed = np.array([k for k, point in enumerate(points) if point.surveyed], dtype=int)
+        self.survey_m = np.array([points[k].position_m for k in self.surveyed]).reshape(-1, 3)
+        self.survey_sigma_m = np.array([points[k].sigma_m for k in self.surveyed]).reshape(-1, 3)
+        rows = [
+            (i, axis, prior.mean_m[axis] - self.pole_offset_m[i, axis], prior.sigma_m[axis])
+            for i, prior in enumerate(priors)
+            if prior is not None
+            for axis in range(3)
+            if math.isfinite(prior.sigma_m[axis])
+        ]
+        self.prior_rows = rows
+        self.prior_count = len(rows)
+        self.parameter_count = 3 * (self.n + self.m)
+        self.length_rows = self.n * self.m
+        self.row_count = self.length_rows + 3 * len(self.surveyed) + len(rows)
+
+    def unpack(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(V (n, 3), G (m, 3)) from the parameter vector."""
+        return theta[: 3 * self.n].reshape(self.n, 3), theta[3 * self.n :].reshape(self.m, 3)
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        """Whitened residuals: lengths (point-major), surveys, priors."""
+        virtual, ground = self.unpack(theta)
+        distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2)
+        parts = [((distance - self.lengths_m) / self.length_sigma_m[:, None]).ravel()]
+        parts.append(((ground[self.surveyed] - self.survey_m) / self.survey_sigma_m).ravel())
+        parts.append(np.array([(virtual[i, axis] - mean) / sigma for i, axis, mean, sigma in self.prior_rows]))
+        return np.concatenate(parts)
+
+    def jacobian(self, theta: np.ndarray) -> np.ndarray:
+        """Jacobian of ``residuals`` (rows, parameters)."""
+        virtual, ground = self.unpack(theta)
+        jac = np.zeros((self.row_count, self.parameter_count))
+        offsets = virtual[None, :, :] - ground[:, None, :]  # (m, n, 3)
+        units = offsets / np.linalg.norm(offsets, axis=2, keepdims=True) / self.length_sigma_m[:, None, None]
+        for k in range(self.m):
+            for i in range(self.n):
+                row = k * self.n + i
+                jac[row, 3 * i : 3 * i + 3] = units[k, i]
+                jac[row, 3 * (self.n + k) : 3 * (self.n + k) + 3] = -units[k, i]
+        for s, k in enumerate(self.surveyed):
+            for axis in range(3):
+                jac[self.length_rows + 3 * s + axis, 3 * (self.n + k) + axis] = 1.0 / self.survey_sigma_m[s, axis]
+        base = self.length_rows + 3 * len(self.surveyed)
+        for row, (i, axis, _, sigma) in enumerate(self.prior_rows):
+            jac[base + row, 3 * i + axis] = 1.0 / sigma
+        return jac
+
+    def point_rows(self, k: int) -> np.ndarray:
+        """Row indices of point k's measurements (its lengths, and its survey if surveyed)."""
+        rows = list(range(k * self.n, (k + 1) * self.n))
+        where = np.flatnonzero(self.surveyed == k)
+        if len(where):
+            rows += [self.length_rows + 3 * int(where[0]) + axis for axis in range(3)]
+        return np.array(rows)
+
+    def theta(self, virtual_m: np.ndarray, ground_m: np.ndarray) -> np.ndarray:
+        """The parameter vector of virtual pulleys (n, 3) and ground points (m, 3)."""
+        return np.concatenate([np.asarray(virtual_m, dtype=float).ravel(), np.asarray(ground_m, dtype=float).ravel()])
+
+    def information(self, theta: np.ndarray) -> np.ndarray:
+        """Fisher information ``J^T J`` of all parameters at theta."""
+        jac = self.jacobian(theta)
+        return jac.T @ jac
+
+    def pole_top_covariance(self, theta: np.ndarray) -> np.ndarray:
+        """Cramer-Rao bound (n, 3, 3) of the pole tops at theta (the V blocks of the inverse information)."""
+        covariance = _checked_inverse(self.information(theta), self)
+        return np.array([covariance[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(self.n)])
+
+
+def _checked_inverse(information: np.ndarray, problem: GroundProblem) -> np.ndarray:
+    """Inverse of an information matrix, or a refusal naming what the data leave undetermined."""
+    scale = 1.0 / np.sqrt(np.maximum(np.diag(information), 1e-300))
+    normalised = information * scale[:, None] * scale[None, :]
+    eigenvalues, eigenvectors = np.linalg.eigh(normalised)
+    if eigenvalues[0] <= eigenvalues[-1] / MAX_CONDITION:
+        weakest = eigenvectors[:, 0] ** 2
+        names = problem.robot.keys + [point.name for point in problem.points]
+        share = [weakest[3 * j : 3 * j + 3].sum() for j in range(problem.n + problem.m)]
+        involved = [names[j] for j in np.argsort(share)[::-1] if share[j] > 0.1]
+        raise CalibrationRefusal(
+            f"the data do not determine every pole top (undetermined: {', '.join(involved)}): give at least 3 "
+            "well-spread surveyed ground points (not collinear), or pole priors"
+        )
+    return (np.linalg.inv(normalised) * scale[:, None]) * scale[None, :]
+
+
+# ----------------------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class PoleTopEstimate:
+    """One pair's calibrated pole top and pulleys with their uncertainty."""
+
+    key: str
+    pole_top_m: np.ndarray  # (3,) crossbar centre at the pulleys' exit height
+    pulleys_m: np.ndarray  # (2, 3)
+    covariance_m2: np.ndarray  # (3, 3) reported (bound x variance factor when that exceeds 1)
+    bound_covariance_m2: np.ndarray  # (3, 3) Cramer-Rao bound of the given data
+    prior_sigma_m: np.ndarray | None  # (3,) the prior used, inf per axis without one
+
+    @property
+    def sigma_m(self) -> np.ndarray:
+        """Reported 1-sigma per axis."""
+        return np.sqrt(np.diag(self.covariance_m2))
+
+    @property
+    def bound_sigma_m(self) -> np.ndarray:
+        """Cramer-Rao 1-sigma per axis."""
+        return np.sqrt(np.diag(self.bound_covariance_m2))
+
+    @property
+    def sigma_3d_m(self) -> float:
+        """Reported RMS 3-D uncertainty, sqrt(trace)."""
+        return float(math.sqrt(np.trace(self.covariance_m2)))
+
+
+@dataclass(frozen=True)
+class PointResidual:
+    """A ground point's fit: length residuals, survey adjustment and its outlier test."""
+
+    name: str
+    surveyed: bool
+    length_residual_m: dict[str, float]  # fitted minus read, per pair
+    adjustment_m: np.ndarray | None  # fitted position minus surveyed position
+    fitted_position_m: np.ndarray
+    test_statistic: float  # chi-square of the point's deletion test (nan without redundancy)
+    test_threshold: float
+    outlier: bool
+
+
+@dataclass(frozen=True)
+class GroundCalibration:
+    """The result of a ground-point calibration."""
+
+    method: str  # "three-sphere" | "least-squares" | "self-calibration"
+    robot: Robot
+    poles: tuple[PoleTopEstimate, ...]
+    points: tuple[PointResidual, ...]
+    chi_square: float
+    dof: int
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def variance_factor(self) -> float:
+        """chi^2 / dof (1 when the stated sigmas are right; nan without redundancy)."""
+        return self.chi_square / self.dof if self.dof > 0 else math.nan
+
+    @property
+    def outliers(self) -> list[str]:
+        """Names of the points that fail the deletion test, worst first."""
+        flagged = [p for p in self.points if p.outlier]
+        return [p.name for p in sorted(flagged, key=lambda p: -p.test_statistic / p.test_threshold)]
+
+    @property
+    def rms_length_residual_m(self) -> float:
+        """RMS of all length residuals."""
+        values = [v for p in self.points for v in p.length_residual_m.values()]
+        return float(np.sqrt(np.mean(np.square(values))))
+
+    @property
+    def worst(self) -> PoleTopEstimate:
+        """The pole top with the largest reported uncertainty."""
+        return max(self.poles, key=lambda pole: pole.sigma_3d_m)
+
+
+# ----------------------------------------------------------------------------------------- solving
+
+
+def _best_triangle(positions_m: np.ndarray) -> tuple[int, int, int]:
+    """Indices of the three points spanning the largest horizontal triangle."""
+
+    def area(triangle: tuple[int, ...]) -> float:
+        (ax, ay), (bx, by), (cx, cy) = positions_m[list(triangle), :2]
+        return abs((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
+
+    a, b, c = max(itertools.combinations(range(len(positions_m)), 3), key=area)
+    return a, b, c
+
+
+def collinearity(positions_m: np.ndarray) -> tuple[float, float]:
+    """(RMS distance off the best-fit line, extent along it) of points' horizontal positions, metres."""
+    centred = positions_m[:, :2] - positions_m[:, :2].mean(axis=0)
+    singular = np.linalg.svd(centred, compute_uv=False)
+    count = math.sqrt(len(positions_m))
+    return float(singular[1] / count), float(singular[0] / count)
+
+
+def _three_sphere(problem: GroundProblem, triangle: tuple[int, int, int]) -> np.ndarray:
+    """The paper's step: each virtual pulley as the upper root of three spheres around surveyed points."""
+    ground = problem.survey_m[list(triangle)]
+    radii = problem.lengths_m[problem.surveyed[list(triangle)]]  # (3 points, n pairs)
+    virtual, miss = trilaterate(np.broadcast_to(ground, (problem.n, 3, 3)), radii.T, root="upper")
+    worst = int(np.argmax(miss))
+    if miss[worst] > THREE_SPHERE_MISS_TOLERANCE_M:
+        names = ", ".join(problem.points[problem.surveyed[k]].name for k in triangle)
+        raise CalibrationRefusal(
+            f"{problem.robot.keys[worst]}: the spheres around {names} do not meet (they miss by "
+            f"{miss[worst] * 1e3:.0f} mm): a misread length or a misplaced point"
+        )
+    return virtual
+
+
+def _initial_guess(problem: GroundProblem) -> np.ndarray:
+    if len(problem.surveyed) >= 3:
+        virtual = _three_sphere(problem, _best_triangle(problem.survey_m))
+    else:
+        virtual = problem.robot.virtual_pulleys_m.copy()
+        for i, axis, mean, _ in problem.prior_rows:
+            virtual[i, axis] = mean
+    ground = np.zeros((problem.m, 3))
+    ground[problem.surveyed] = problem.survey_m
+    free = [k for k in range(problem.m) if k not in set(problem.surveyed.tolist())]
+    if free:
+        # Unsurveyed poses hang below the pole tops: the lower root of the first three pairs.
+        below, _ = trilaterate(np.broadcast_to(virtual[:3], (len(free), 3, 3)), problem.lengths_m[free, :3])
+        ground[free] = below
+    return problem.theta(virtual, ground)
+
+
+def _solve(problem: GroundProblem, start: np.ndarray) -> np.ndarray:
+    _checked_inverse(problem.information(start), problem)
+    method = "lm" if problem.row_count >= problem.parameter_count else "trf"
+    solution = least_squares(
+        problem.residuals, start, jac=problem.jacobian, method=method, xtol=1e-14, ftol=1e-14, gtol=1e-14,
+        max_nfev=200,
+    )
+    return solution.x
+
+
+def _point_tests(problem: GroundProblem, theta: np.ndarray, dof: int) -> list[tuple[float, float, bool]]:
+    """Per point: (chi-square drop when its block is deleted, threshold, outlier?)."""
+    if dof <= 0:
+        return [(math.nan, math.nan, False)] * problem.m
+    jac = problem.jacobian(theta)
+    residuals = problem.residuals(theta)
+    hat = jac @ np.linalg.pinv(jac.T @ jac) @ jac.T
+    alpha = OUTLIER_FALSE_ALARM / problem.m
+    results = []
+    for k in range(problem.m):
+        rows = problem.point_rows(k)
+        block = np.eye(len(rows)) - hat[np.ix_(rows, rows)]
+        eigenvalues, eigenvectors = np.linalg.eigh(block)
+        keep = eigenvalues > 1e-8
+        rank = int(np.count_nonzero(keep))
+        if rank == 0:
+            results.append((math.nan, math.nan, False))
+            continue
+        projected = eigenvectors[:, keep].T @ residuals[rows]
+        statistic = float(np.sum(projected**2 / eigenvalues[keep]))
+        threshold = float(chi2.ppf(1.0 - alpha, rank))
+        results.append((statistic, threshold, statistic > threshold))
+    return results
+
+
+def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bool = True) -> GroundCalibration:
+    """Calibrate every pole top from the lengths read at ground points (and the pole priors).
+
+    Raises InputError for measurements that do not fit the robot, CalibrationRefusal when the data
+    cannot determine the pole tops. The returned robot has the calibrated pulleys (input untouched).
+    """
+    measurements.check_robot(robot)
+    warnings: list[str] = []
+    points = list(measurements.points)
+    unsurveyed = [p.name for p in points if not p.surveyed]
+    if unsurveyed and robot.pair_count == 3:
+        warnings.append(
+            f"ignored unsurveyed pose(s) {', '.join(unsurveyed)}: with 3 pairs an unsurveyed pose adds no redundancy"
+        )
+        points = [p for p in points if p.surveyed]
+    priors = [pole_top_prior(pair) for pair in robot.pairs] if use_priors else [None] * robot.pair_count
+    surveyed_positions = np.array([p.position_m for p in points if p.surveyed]).reshape(-1, 3)
+    has_priors = any(prior is not None for prior in priors)
+    if len(surveyed_positions) < 3 and not has_priors:
+        raise CalibrationRefusal(
+            f"{measurements.source}: {len(surveyed_positions)} surveyed ground point(s): the frame needs at least 3 "
+            "(or pole priors in the robot file)"
+        )
+    if len(surveyed_positions) >= 3:
+        off_line_m, extent_m = collinearity(surveyed_positions)
+        if off_line_m < COLLINEAR_RATIO * extent_m:
+            message = (
+                f"the surveyed ground points are nearly collinear ({off_line_m:.2f} m RMS off their common line, "
+                f"{extent_m:.1f} m along it)"
+            )
+            if off_line_m < 0.05 and not has_priors:
+                raise CalibrationRefusal(f"{measurements.source}: {message}: pole tops cannot be located")
+            warnings.append(message)
+    problem = GroundProblem(robot, points, priors)
+    dof = problem.row_count - problem.parameter_count
+    if len(surveyed_positions) == 3 and not has_priors and not unsurveyed:
+        method = "three-sphere"
+        theta = problem.theta(_three_sphere(problem, (0, 1, 2)), problem.survey_m)
+    else:
+        method = "self-calibration" if any(not p.surveyed for p in points) else "least-squares"
+        theta = _solve(problem, _initial_guess(problem))
+    virtual, ground = problem.unpack(theta)
+    residuals = problem.residuals(theta)
+    chi_square = float(residuals @ residuals)
+    bound = problem.pole_top_covariance(theta)
+    inflation = max(1.0, chi_square / dof) if dof > 0 else 1.0
+    if dof > 0 and chi_square / dof > float(chi2.ppf(0.999, dof)) / dof:
+        warnings.append(
+            f"residuals are {math.sqrt(chi_square / dof):.1f}x the stated sigmas (chi^2 {chi_square:.1f} for {dof} "
+            "degrees of freedom): sigmas too optimistic or an outlier; reported uncertainties are scaled up"
+        )
+    pulleys = virtual[:, None, :] + robot.attachments_m
+    poles = tuple(
+        PoleTopEstimate(
+            key,
+            virtual[i] + problem.pole_offset_m[i],
+            pulleys[i],
+            bound[i] * inflation,
+            bound[i],
+            None if priors[i] is None else priors[i].sigma_m,
+        )
+        for i, key in enumerate(robot.keys)
+    )
+    tests = _point_tests(problem, theta, dof)
+    distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2)
+    point_results = []
+    survey_index = {int(k): s for s, k in enumerate(problem.surveyed)}
+    for k, point in enumerate(points):
+        adjustment = ground[k] - problem.survey_m[survey_index[k]] if k in survey_index else None
+        residual = {key: float(distance[k, i] - problem.lengths_m[k, i]) for i, key in enumerate(robot.keys)}
+        point_results.append(PointResidual(point.name, point.surveyed, residual, adjustment, ground[k], *tests[k]))
+    outliers = sorted((p for p in point_results if p.outlier), key=lambda p: -p.test_statistic / p.test_threshold)
+    if outliers:
+        worst = outliers[0]
+        warnings.append(
+            f"point '{worst.name}' is out of line with the others (deletion test {worst.test_statistic:.1f} > "
+            f"{worst.test_threshold:.1f}): check it, or drop it (--drop {worst.name}) and calibrate again"
+        )
+    return GroundCalibration(
+        method, robot.with_pulleys(pulleys), poles, tuple(point_results), chi_square, dof, tuple(warnings)
+    )
