@@ -102,6 +102,7 @@ class EmulatedDrive:
         self._state = State.SWITCH_ON_DISABLED
         self._last_controlword = 0
         self._homing: _Homing | None = None
+        self.homed = False  # homed since power-on: software limits apply
         self._fe_since_s: float | None = None
         self._demand_counts = self.position_counts
         self._boot(now_s)
@@ -319,6 +320,7 @@ class EmulatedDrive:
         """Encoder loses its reference: fault, position jumps to an arbitrary value, token cleared."""
         with self._lock:
             self._offset_counts += 123457.0
+            self.homed = False
             self._values[(od.POSITION_REFERENCE_TOKEN, 0)] = 0
             self._fault(od.EMCY_ENCODER)
 
@@ -545,11 +547,13 @@ class EmulatedDrive:
         if self.brake_engaged:
             self.velocity_counts_s = 0.0
         else:
-            low, high = (int(self._values[(od.SOFTWARE_POSITION_LIMIT, s)]) for s in (1, 2))
             target = float(int(self._values[(od.TARGET_POSITION, 0)]))
             if self._last_controlword & od.CW_HALT:
                 target = float(self.position_counts)
-            self._demand_counts = min(max(target, low), high)
+            if self.homed:  # software limits (0x607D) mean nothing before the position is referenced
+                low, high = (int(self._values[(od.SOFTWARE_POSITION_LIMIT, s)]) for s in (1, 2))
+                target = min(max(target, low), high)
+            self._demand_counts = target
             vmax = float(self._values[(od.MAX_PROFILE_VELOCITY, 0)])
             amax = self.params.max_accel_counts_s2
             wanted = (self._demand_counts - self.position_counts) / dt
@@ -605,6 +609,7 @@ class EmulatedDrive:
         self._offset_counts = int(self._values[(od.HOME_OFFSET, 0)]) - self.motor_counts
         self._demand_counts = self.position_counts
         self._values[(od.TARGET_POSITION, 0)] = self.position_counts
+        self.homed = True
         self._homing.succeed()
 
 

@@ -1,0 +1,148 @@
+"""The truck service: opens the truck's CAN bus, boots its winch drives and runs their control cycle.
+
+``TruckAgent(config)`` builds the drive stack on the configured bus (or on a bus it is given):
+canopen network (plus black box), one ``DriveLink`` and ``WinchExecutor`` per winch, one SDO worker and
+one ``ControlLoop``. ``start()`` boots every drive, restores persisted homing and starts the cycle;
+``executors[name]`` is the per-winch API (enable, jog, home, set_source, status); ``close()`` brakes,
+disables and releases the bus. ``main`` is the ``rdcr-agent`` command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import dataclasses
+import json
+import logging
+import signal
+import sys
+import threading
+
+import can
+
+from firmware_host.blackbox import BlackBox
+from firmware_host.canbus import BusUnavailable, open_bus
+from firmware_host.clock import Clock
+from firmware_host.config import TruckConfig, TruckConfigError, load_truck_config
+from firmware_host.control_loop import ControlLoop, ErrorFrameListener
+from firmware_host.drive import CanNetwork, DriveError, DriveLink
+from firmware_host.executor import MotionRefused, WinchExecutor, WinchStatus
+from firmware_host.state import HomingStore
+
+log = logging.getLogger(__name__)
+
+
+class TruckAgent:
+    """The drive stack of one truck."""
+
+    def __init__(self, config: TruckConfig, bus: can.BusABC | None = None, clock: Clock | None = None,
+                 blackbox: bool = True) -> None:
+        self.config = config
+        self.clock = clock or Clock()
+        self._own_bus = bus is None
+        self.bus = open_bus(config.bus) if bus is None else bus
+        self.blackbox = None
+        if blackbox and config.blackbox_dir is not None:
+            self.blackbox = BlackBox(config.blackbox_dir, config.truck_id, config.blackbox_max_bytes)
+        self.network = CanNetwork(self.bus, self.blackbox.record_sent if self.blackbox else None)
+        self.sdo_worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdcr-sdo")
+        store = HomingStore(config.state_dir, config.truck_id)
+        self.links = {name: DriveLink(self.network, winch, config, self.clock)
+                      for name, winch in config.winches.items()}
+        self.executors = {name: WinchExecutor(link, store, self.sdo_worker, self.clock.now)
+                          for name, link in self.links.items()}
+        self.loop = ControlLoop(self.network, list(self.executors.values()), 1.0 / config.cycle_hz, self.clock,
+                                config.host_node_id, config.host_heartbeat_period_s)
+        self.network.listeners.append(ErrorFrameListener(self.loop))
+        if self.blackbox is not None:
+            self.network.listeners.append(self.blackbox)
+        self.network.connect()
+        self._closed = False
+
+    def start(self, boot_timeout_s: float = 2.0) -> None:
+        """Boot and configure every drive, restore homing, start the cycle. Raises DriveError."""
+        for name, link in self.links.items():
+            link.boot(boot_timeout_s)
+            self.executors[name].restore_homing()
+        self.loop.start()
+
+    def executor(self, winch: str) -> WinchExecutor:
+        """The executor of one winch; unknown names raise KeyError naming the known ones."""
+        try:
+            return self.executors[winch]
+        except KeyError:
+            raise KeyError(f"truck {self.config.truck_id} has no winch {winch!r}; "
+                           f"known: {', '.join(self.executors)}") from None
+
+    def status(self) -> list[WinchStatus]:
+        return [executor.status() for executor in self.executors.values()]
+
+    def close(self, disable: bool = True) -> None:
+        """Brake and disable every winch (unless ``disable`` is False), stop the cycle, release the bus."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if disable and self.loop.running:
+                for executor in self.executors.values():
+                    try:
+                        executor.disable()
+                    except DriveError as error:
+                        log.error("%s", error)
+        finally:
+            self.loop.stop()
+            self.sdo_worker.shutdown(wait=True, cancel_futures=True)
+            self.network.disconnect()  # stops the notifier, which stops its listeners (black box too)
+            if self._own_bus:
+                self.bus.shutdown()
+
+
+def status_json(agent: TruckAgent) -> str:
+    """One JSON line of the truck's status."""
+    return json.dumps({"truck": agent.config.truck_id, "t_s": round(agent.clock.now(), 3),
+                       "winches": [dataclasses.asdict(s) for s in agent.status()]})
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``rdcr-agent --config TRUCK.toml``: enable, hold and report the truck's winches on stdout."""
+    parser = argparse.ArgumentParser(prog="rdcr-agent", description=main.__doc__)
+    parser.add_argument("--config", required=True, help="truck file (TOML)")
+    parser.add_argument("--hil", action="store_true", help="run emulated drives behind the configured bus")
+    parser.add_argument("--duration", type=float, default=None, help="run this many seconds (default: forever)")
+    parser.add_argument("--report-period", type=float, default=1.0, help="seconds between status lines")
+    parser.add_argument("--no-enable", action="store_true", help="boot and report only, do not enable")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s")
+    world = None
+    try:
+        config = load_truck_config(args.config)
+        if args.hil:  # the HIL is hardware: only the entry point may reach for it
+            from hil.world import start_hil_for
+
+            world, config = start_hil_for(config)
+        agent = TruckAgent(config)
+    except (TruckConfigError, BusUnavailable) as error:
+        print(f"rdcr-agent: error: {error}", file=sys.stderr)
+        sys.exit(2)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    code = 0
+    try:
+        agent.start()
+        if not args.no_enable:
+            for executor in agent.executors.values():
+                executor.enable()
+        while not stop.wait(args.report_period):
+            print(status_json(agent), flush=True)
+            if args.duration is not None and agent.clock.now() >= args.duration:
+                break
+    except (DriveError, MotionRefused) as error:
+        print(f"rdcr-agent: error: {error}", file=sys.stderr)
+        code = 3
+    except KeyboardInterrupt:
+        pass
+    finally:
+        agent.close()
+        if world is not None:
+            world.stop()
+    sys.exit(code)

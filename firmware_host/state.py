@@ -1,0 +1,81 @@
+"""Persisted homing state of each winch, written atomically (temp file, fsync, rename).
+
+A record ties the counts-to-length mapping to the drive that made it: its CiA 301 identity (0x1018)
+and the position-reference token the agent wrote into the drive (0x2000, cleared by the drive when it
+reboots or its encoder loses position). ``check_homing`` decides after an agent restart whether the
+record still holds and, when not, says why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+
+@dataclasses.dataclass(frozen=True)
+class HomingRecord:
+    """What homing established: the drive's identity, its token, where and when."""
+
+    winch: str
+    identity: tuple[int, int, int, int]  # vendor, product, revision, serial
+    token: int
+    counts: int
+    length_m: float
+    method: str
+    homed_at_s: float  # wall-clock time.time()
+
+
+class HomingStore:
+    """One JSON file per winch under ``state_dir``."""
+
+    def __init__(self, state_dir: Path, truck_id: str) -> None:
+        self.state_dir = state_dir
+        self.truck_id = truck_id
+
+    def path(self, winch: str) -> Path:
+        return self.state_dir / f"{self.truck_id}-{winch}-homing.json"
+
+    def save(self, record: HomingRecord) -> None:
+        """Write the record atomically: readers see the old file or the new one, never a mix."""
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        path = self.path(record.winch)
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "w", encoding="utf-8") as handle:
+            json.dump(dataclasses.asdict(record), handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+        directory = os.open(self.state_dir, os.O_RDONLY)
+        try:
+            os.fsync(directory)
+        finally:
+            os.close(directory)
+
+    def load(self, winch: str) -> HomingRecord | None:
+        """The stored record, or None when there is none or it is unreadable."""
+        try:
+            data = json.loads(self.path(winch).read_text(encoding="utf-8"))
+            data["identity"] = tuple(data["identity"])
+            return HomingRecord(**data)
+        except (OSError, ValueError, TypeError, KeyError):
+            return None
+
+    def clear(self, winch: str) -> None:
+        """Forget a winch's homing."""
+        self.path(winch).unlink(missing_ok=True)
+
+
+def check_homing(record: HomingRecord | None, identity: tuple[int, int, int, int],
+                 drive_token: int) -> str | None:
+    """None when the record still holds for this drive, else the reason the winch is unhomed."""
+    if record is None:
+        return "never homed"
+    if record.identity != identity:
+        return f"different drive: homed with identity {record.identity}, now {identity}"
+    if drive_token == 0:
+        return "drive rebooted or its encoder lost position since homing (position reference cleared)"
+    if drive_token != record.token:
+        return f"drive position reference token {drive_token:#x} does not match the homing record"
+    return None
