@@ -29,7 +29,9 @@ from firmware_host.state import HomingRecord, HomingStore, check_homing
 log = logging.getLogger(__name__)
 
 _TORQUELESS_GUARDS = ("drive_fault", "sto")
-_ENCODER_LOSS_EMCY = od.EMCY_ENCODER
+# EMCY codes that name a more specific guard than "emcy"
+_EMCY_GUARDS = {od.EMCY_STO: "sto", od.EMCY_ENCODER: "encoder_jump", od.EMCY_HEARTBEAT: "heartbeat",
+                od.EMCY_FOLLOWING_ERROR: "following_error"}
 
 
 class MotionRefused(RuntimeError):
@@ -351,9 +353,10 @@ class WinchExecutor:
             fb = self.link.feedback()
             for emcy in self.link.take_emergencies():
                 if emcy.code & 0xFF00:
-                    if emcy.code == _ENCODER_LOSS_EMCY and self.homed:
+                    if emcy.code == od.EMCY_ENCODER and self.homed:
                         self._unhome(f"drive reported encoder loss (EMCY 0x{emcy.code:04X})")
-                    self._trip(Trip("emcy", f"winch {self.winch.name}: EMCY 0x{emcy.code:04X} "
+                    self._trip(Trip(_EMCY_GUARDS.get(emcy.code, "emcy"),
+                                    f"winch {self.winch.name}: drive sent EMCY 0x{emcy.code:04X} "
                                     f"(error register 0x{emcy.register:02X})"), t_s)
             if self.mode is Mode.HOMING:
                 self.guards.reset_position()
@@ -509,14 +512,13 @@ class WinchExecutor:
         if self._job is None:
             self._job = self._sdo.submit(self.link.set_brake, True)
         finished = self._job_finished(t_s, self.winch.brake.engage_s)
-        if finished is not None:
-            self._brake_engaged = finished or self._brake_engaged
-            if not finished:
-                log.error("winch %s: brake command failed; disabling (the drive's own fault reaction holds the "
-                          "brake)", self.winch.name)
+        if finished is True:
+            self._brake_engaged = True
             self._source, self._commanded = None, None
             self._set_mode(Mode.OFF)
             return od.CW_DISABLE_VOLTAGE, hold
+        if finished is False:  # never remove torque without a confirmed brake: keep holding, retry
+            log.error("winch %s: brake not confirmed; holding with torque and retrying", self.winch.name)
         if state is State.QUICK_STOP_ACTIVE:
             return od.CW_QUICK_STOP, hold
         return od.CW_ENABLE_OPERATION, hold

@@ -90,6 +90,7 @@ class EmulatedDrive:
         self.velocity_counts_s = 0.0
         self.load_torque_permille = 0
         self.sto_active = False
+        self.jammed = False  # shaft mechanically stuck (fault injection)
         self.fault_code = od.EMCY_NO_ERROR
         self.emcy_log: list[int] = []
         self._power_on(time.monotonic() if now_s is None else now_s)
@@ -329,6 +330,11 @@ class EmulatedDrive:
         with self._lock:
             self._offset_counts += delta_counts
 
+    def set_jammed(self, jammed: bool) -> None:
+        """Jam (True) or free the shaft: a jammed shaft does not move whatever the motor does."""
+        with self._lock:
+            self.jammed = jammed
+
     def set_sto(self, active: bool) -> None:
         """Open (True) or close the safe-torque-off chain."""
         with self._lock:
@@ -544,7 +550,7 @@ class EmulatedDrive:
         self._demand_counts = self.position_counts
 
     def _csp_step(self, dt: float, now_s: float) -> None:
-        if self.brake_engaged:
+        if self.brake_engaged or self.jammed:
             self.velocity_counts_s = 0.0
         else:
             target = float(int(self._values[(od.TARGET_POSITION, 0)]))

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 FAULT_KINDS = (
     "drive_fault", "encoder_jump", "position_loss", "drop_frames", "delay_frames", "silence",
-    "bus_off", "sto", "load_torque", "power_cycle", "clear",
+    "bus_off", "sto", "jam", "load_torque", "power_cycle", "clear",
 )
 
 
@@ -71,7 +71,7 @@ def inject(host: DriveHost, node_id: int, kind: str, **params: Any) -> None:
     """Apply one named fault to the drive ``node_id`` on ``host`` (frame faults hit the whole bus).
 
     Kinds: drive_fault [code], encoder_jump delta_counts, position_loss, drop_frames count [cob_ids],
-    delay_frames delay_s, silence [on], bus_off, sto [on], load_torque torque_permille, power_cycle,
+    delay_frames delay_s, silence [on], bus_off, sto [on], jam [on], load_torque torque_permille, power_cycle,
     clear.
     """
     if kind not in FAULT_KINDS:
@@ -98,6 +98,8 @@ def inject(host: DriveHost, node_id: int, kind: str, **params: Any) -> None:
         faults.silent = faults.deaf = True
     elif kind == "sto":
         drive.set_sto(bool(params.get("on", True)))
+    elif kind == "jam":
+        drive.set_jammed(bool(params.get("on", True)))
     elif kind == "load_torque":
         drive.set_load_torque(float(params["torque_permille"]))
     elif kind == "power_cycle":

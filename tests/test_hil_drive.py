@@ -1,0 +1,156 @@
+"""The emulated drive against canopen's own master (RemoteNode, BaseNode402, PDO API) on a virtual bus."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from collections.abc import Iterator
+
+import can
+import canopen
+import pytest
+from canopen.profiles.p402 import BaseNode402
+from truck_helpers import wait_for
+
+from firmware_host import cia402 as od
+from firmware_host.canbus import BusUnavailable
+from hil.drive import EDS_PATH, DriveHost, EmulatedDrive, MotorParams
+from hil.faults import inject
+from hil.transport import make_link
+
+NODE = 5
+_names = itertools.count()
+
+
+@pytest.fixture
+def bench() -> Iterator[tuple[DriveHost, EmulatedDrive, canopen.Network, BaseNode402]]:
+    channel = f"hil-drive-{os.getpid()}-{next(_names)}"
+    host = DriveHost(can.Bus(interface="virtual", channel=channel, receive_own_messages=False))
+    drive = host.add_drive(NODE, MotorParams(negative_switch_counts=-5000.0))
+    host.start()
+    network = canopen.Network(can.Bus(interface="virtual", channel=channel))
+    network.connect()
+    node = BaseNode402(NODE, str(EDS_PATH))
+    network.add_node(node)
+    try:
+        yield host, drive, network, node
+    finally:
+        network.disconnect()  # also shuts its bus down
+        host.stop()
+
+
+def test_sdo_expedited_segmented_and_aborts(bench) -> None:
+    _, drive, _, node = bench
+    assert node.sdo[0x1008].raw == "RDCR emulated winch drive"  # segmented upload
+    assert node.sdo[0x1018][1].raw == 0x524
+    node.sdo.download(od.HOME_OFFSET, 0, (123456).to_bytes(4, "little", signed=True), force_segment=True)
+    assert drive.read(od.HOME_OFFSET) == 123456  # segmented download
+    with pytest.raises(canopen.SdoAbortedError) as missing:
+        node.sdo.upload(0x5555, 0)
+    assert missing.value.code == 0x06020000
+    with pytest.raises(canopen.SdoAbortedError) as read_only:
+        node.sdo[od.STATUSWORD].raw = 0
+    assert read_only.value.code == 0x06010002
+    with pytest.raises(canopen.SdoAbortedError) as unmappable:
+        node.sdo[od.TPDO_MAP][1].raw = od.pdo_map_entry(od.HOME_OFFSET, 0, 32)
+    assert unmappable.value.code == 0x06040041
+
+
+def test_base_node_402_runs_it_through_the_state_machine(bench) -> None:
+    _, drive, _, node = bench
+    node.nmt.state = "OPERATIONAL"
+    node.setup_402_state_machine()
+    node.op_mode = "CYCLIC SYNCHRONOUS POSITION"
+    node.sdo[od.DIGITAL_OUTPUTS][1].raw = 0  # release the brake
+    node.state = "OPERATION ENABLED"
+    assert node.state == "OPERATION ENABLED" and drive.state is od.State.OPERATION_ENABLED
+    node.state = "SWITCH ON DISABLED"
+    assert drive.state is od.State.SWITCH_ON_DISABLED
+
+
+def test_base_node_402_homing_methods(bench) -> None:
+    _, drive, _, node = bench
+    node.nmt.state = "OPERATIONAL"
+    node.setup_402_state_machine()
+    node.sdo[od.DIGITAL_OUTPUTS][1].raw = 0
+    node.sdo[od.HOMING_METHOD].raw = 37
+    node.sdo[od.HOME_OFFSET].raw = 4242
+    assert node.homing(timeout=3)
+    assert node.sdo[od.POSITION_ACTUAL].raw == 4242
+    node.sdo[od.HOMING_METHOD].raw = od.HOMING_ON_NEGATIVE_LIMIT_SWITCH
+    node.sdo[od.HOME_OFFSET].raw = 100
+    node.sdo[od.HOMING_SPEEDS][1].raw = 200_000
+    node.sdo[od.HOMING_SPEEDS][2].raw = 50_000
+    node.state = "SWITCHED ON"
+    assert node.homing(timeout=5)  # moves down onto the switch at -5000, back to its edge
+    assert abs(drive.motor_counts - (-5000.0)) < 1.0
+    assert node.sdo[od.POSITION_ACTUAL].raw == 100
+
+
+def test_pdos_configured_by_the_library_and_sent_on_sync(bench) -> None:
+    _, _, network, node = bench
+    node.tpdo.read()
+    node.rpdo.read()
+    node.tpdo[1].clear()
+    node.tpdo[1].add_variable(od.STATUSWORD)
+    node.tpdo[1].add_variable(od.POSITION_ACTUAL)
+    node.tpdo[1].trans_type = 1
+    node.tpdo[1].enabled = True
+    node.tpdo.save()
+    node.rpdo[1].clear()
+    node.rpdo[1].add_variable(od.CONTROLWORD)
+    node.rpdo[1].add_variable(od.TARGET_POSITION)
+    node.rpdo[1].enabled = True
+    node.rpdo.save()
+    node.nmt.state = "OPERATIONAL"
+    node.sdo[od.MODES_OF_OPERATION].raw = od.MODE_CSP
+    node.sdo[od.DIGITAL_OUTPUTS][1].raw = 0
+    for word in (od.CW_SHUTDOWN, od.CW_SWITCH_ON, od.CW_ENABLE_OPERATION):
+        node.sdo[od.CONTROLWORD].raw = word
+    for step in range(1, 21):
+        node.rpdo[1]["Controlword"].raw = od.CW_ENABLE_OPERATION
+        node.rpdo[1]["Target position"].raw = 100 * step
+        node.rpdo[1].transmit()
+        network.sync.transmit()
+        node.tpdo[1].wait_for_reception(timeout=1.0)
+    wait_for(lambda: node.tpdo[1]["Position actual value"].raw == 2000, what="TPDO with the last target")
+    assert od.decode_state(node.tpdo[1]["Statusword"].raw) is od.State.OPERATION_ENABLED
+
+
+def test_emcy_and_heartbeat_consumer_fault(bench) -> None:
+    host, drive, network, node = bench
+    node.sdo[od.PRODUCER_HEARTBEAT].raw = 20
+    node.nmt.wait_for_heartbeat(timeout=1.0)
+    node.sdo[od.CONSUMER_HEARTBEAT][1].raw = (0x7F << 16) | 50
+    for _ in range(3):
+        network.send_message(0x77F, b"\x05")
+        time.sleep(0.01)
+    wait_for(lambda: drive.state is od.State.FAULT, 2.0, "heartbeat-consumer fault")  # then silence
+    wait_for(lambda: any(e.code == od.EMCY_HEARTBEAT for e in node.emcy.log), 1.0, "EMCY 0x8130")
+    assert drive.brake_engaged
+    node.sdo[od.CONTROLWORD].raw = 0
+    node.sdo[od.CONTROLWORD].raw = od.CW_FAULT_RESET
+    assert drive.state is od.State.SWITCH_ON_DISABLED
+    inject(host, NODE, "drive_fault", code=0x4210)
+    wait_for(lambda: any(e.code == 0x4210 for e in node.emcy.log), 1.0, "EMCY of the injected fault")
+
+
+def test_reset_communication_keeps_position_reset_node_does_not(bench) -> None:
+    _, drive, _, node = bench
+    node.sdo[od.POSITION_REFERENCE_TOKEN].raw = 77
+    drive.motor_counts += 1000
+    node.nmt.send_command(0x82)
+    wait_for(lambda: node.nmt.state == "PRE-OPERATIONAL", 1.0, "boot-up")
+    assert node.sdo[od.POSITION_ACTUAL].raw == 1000 and node.sdo[od.POSITION_REFERENCE_TOKEN].raw == 77
+    node.nmt.send_command(0x81)
+    wait_for(lambda: drive.position_counts == 0, 1.0, "power-on position")
+    assert node.sdo[od.POSITION_REFERENCE_TOKEN].raw == 0
+
+
+def test_socketcan_transport_skips_with_reason() -> None:
+    try:
+        link = make_link("socketcan", "vcan0")
+    except BusUnavailable as error:
+        pytest.skip(str(error))
+    link.drive_bus.shutdown()

@@ -1,0 +1,113 @@
+"""Helpers of the truck tests: truck files in temp folders, an in-process HIL truck, condition waits,
+and the HIL world as a separate process."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import itertools
+import json
+import os
+import subprocess
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from firmware_host.agent import TruckAgent
+from firmware_host.config import TruckConfig, parse_truck_config
+from hil.world import World
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "examples" / "truck-t1.toml"
+EDS = ROOT / "hil" / "rdcr_drive.eds"
+_channels = itertools.count()
+
+
+def truck_dict(channel: str | None = None) -> dict[str, Any]:
+    """The example truck file as a dict, on a fresh virtual channel, EDS path absolute."""
+    data = tomllib.loads(EXAMPLE.read_text())
+    data["bus"]["channel"] = channel or f"test-{os.getpid()}-{next(_channels)}"
+    data["winches"]["w1"]["eds"] = str(EDS)
+    return data
+
+
+def make_config(tmp_path: Path, data: dict[str, Any] | None = None,
+                mutate: Callable[[dict[str, Any]], None] | None = None) -> TruckConfig:
+    """A validated truck config whose state and black box live in ``tmp_path``."""
+    data = copy.deepcopy(data or truck_dict())
+    data["state_dir"] = str(tmp_path / "state")
+    data["blackbox_dir"] = str(tmp_path / "blackbox")
+    if mutate is not None:
+        mutate(data)
+    return parse_truck_config(data, tmp_path / "truck.toml")
+
+
+def wait_for(predicate: Callable[[], Any], timeout_s: float = 5.0, what: str = "condition") -> Any:
+    """Poll ``predicate`` until truthy (returned) or fail after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.005)
+
+
+@contextlib.contextmanager
+def hil_truck(config: TruckConfig, world: World | None = None, enable: bool = True,
+              start_offset_m: float = 0.0) -> Iterator[tuple[World, TruckAgent]]:
+    """An emulated truck (its own world unless given) and a started agent; both end on exit."""
+    own_world = world is None
+    world = world or World("virtual")
+    try:
+        if config.truck_id not in world.trucks:
+            world.add_truck(config, start_offset_m=start_offset_m)
+        agent = TruckAgent(config)
+        try:
+            agent.start()
+            if enable:
+                for executor in agent.executors.values():
+                    executor.enable()
+            yield world, agent
+        finally:
+            agent.close()
+    finally:
+        if own_world:
+            world.stop()
+
+
+class WorldProcess:
+    """``python -m hil.world`` in its own process: slcan pseudo-terminals and a JSON command channel."""
+
+    def __init__(self, config_paths: list[Path], start_offset_m: float = 0.0) -> None:
+        args = [sys.executable, "-m", "hil.world", "--transport", "slcan", "--start-offset", str(start_offset_m)]
+        for path in config_paths:
+            args += ["--config", str(path)]
+        self.process = subprocess.Popen(args, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                        text=True, bufsize=1)
+        try:
+            line = self.process.stdout.readline()
+            self.buses = json.loads(line)["buses"]
+        except Exception:
+            self.close()
+            raise
+
+    def command(self, **request: Any) -> dict[str, Any]:
+        self.process.stdin.write(json.dumps(request) + "\n")
+        self.process.stdin.flush()
+        reply = json.loads(self.process.stdout.readline())
+        assert reply["ok"], reply
+        return reply
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self.process.stdin.close()
+        try:
+            self.process.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(timeout=5)
