@@ -21,7 +21,7 @@ from typing import Any
 from coordinator.errors import InputError, RdcrError
 
 # Command-group modules, imported lazily so that `rdcr ik` never loads Zenoh or CAN.
-COMMAND_MODULES: tuple[str, ...] = ("coordinator.cli.geometry",)
+COMMAND_MODULES: tuple[str, ...] = ("coordinator.cli.geometry", "coordinator.cli.calibrate")
 
 
 @dataclass

@@ -1,0 +1,265 @@
+"""`rdcr calibrate ...`: pole tops from ground points or GNSS, where to put ground points, crossbar alignment.
+
+    rdcr calibrate ground ROBOT.toml MEASUREMENTS.toml -o CALIBRATED.toml [--drop NAME] [--no-priors]
+    rdcr calibrate gps ROBOT.toml SITE.toml --port URL --pair TRUCK/WINCH -o CALIBRATED.toml [--fixes N]
+    rdcr calibrate suggest ROBOT.toml [MEASUREMENTS.toml] [--count N] [--site SITE.toml]
+    rdcr calibrate align ROBOT.toml --heading TRUCK/WINCH=DEG ... [--at X Y Z]
+
+Outputs never replace an existing file (the input included). ``ground`` refuses to write when a point
+fails the outlier test, unless it is dropped (``--drop``) or accepted (``--accept-outliers``). This is
+the one coordinator module that imports ``firmware_host.gnss`` (the CLI may import every package).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from coordinator.alignment import align_crossbars, misalignment_sensitivity, pair_index, platform_rotation
+from coordinator.calibration import (
+    calibrate_from_ground,
+    ground_report,
+    ground_report_text,
+    suggest_ground_points,
+    suggestion_report,
+    suggestion_text,
+)
+from coordinator.calibration_design import DEFAULT_CANDIDATE_SPACING_M, candidate_points
+from coordinator.calibration_gps import (
+    DEFAULT_MAX_MISALIGNMENT_DEG,
+    calibrate_pair_from_gps,
+    gps_report,
+    gps_report_text,
+)
+from coordinator.cli.main import CommandResult, finite_float
+from coordinator.errors import InputError, Refusal
+from coordinator.measurements import load_measurements
+from coordinator.robot import load_robot, save_robot
+from coordinator.site import load_site
+
+DEFAULT_FIXES = 20
+DEFAULT_GNSS_TIMEOUT_S = 30.0
+
+
+def _check_output(output: str, *inputs: str) -> tuple[Path, Path, Path]:
+    """The output robot path and its report paths; InputError if any exists or equals an input."""
+    path = Path(output)
+    for source in inputs:
+        if path.resolve() == Path(source).resolve():
+            raise InputError(f"-o {output}: is an input file; calibration never overwrites its input")
+    reports = (path.with_suffix(".report.json"), path.with_suffix(".report.txt"))
+    for candidate in (path, *reports):
+        if candidate.exists():
+            raise InputError(f"{candidate} exists; refusing to overwrite it (choose another output)")
+    return path, reports[0], reports[1]
+
+
+def _write_reports(json_path: Path, text_path: Path, payload: dict[str, Any], text: str) -> None:
+    json_path.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
+    text_path.write_text(text + "\n")
+
+
+def _stamp() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+
+
+def _ground(args: argparse.Namespace) -> CommandResult:
+    robot = load_robot(args.robot)
+    measurements = load_measurements(args.measurements)
+    output, json_path, text_path = _check_output(args.output, args.robot, args.measurements)
+    result = calibrate_from_ground(robot, measurements, use_priors=not args.no_priors, drop=args.drop or [])
+    payload = ground_report(result)
+    text = ground_report_text(result)
+    if result.outliers and not args.accept_outliers:
+        raise Refusal(
+            f"point '{result.outliers[0]}' fails the outlier test; nothing written. Re-measure it, or run again "
+            f"with --drop {result.outliers[0]} (or --accept-outliers).\n{text}"
+        )
+    worst = result.worst
+    header = (
+        f"Calibrated by `rdcr calibrate ground` at {_stamp()} from {args.measurements} ({result.method}, "
+        f"{len(result.points)} points)\nworst pole-top uncertainty {worst.sigma_3d_m * 1e3:.1f} mm (1 sigma, "
+        f"{worst.key}); report: {json_path.name}"
+    )
+    save_robot(result.robot, output, header=header)
+    _write_reports(json_path, text_path, payload, text)
+    payload["output"] = str(output)
+    payload["report_files"] = [str(json_path), str(text_path)]
+    return CommandResult(payload, f"{text}\nwrote {output} and {json_path.name}, {text_path.name}",
+                         files=[str(output), str(json_path), str(text_path)])
+
+
+def _gps(args: argparse.Namespace) -> CommandResult:
+    from firmware_host.gnss import GnssError, GnssReader, average_fixes, quality_name
+
+    robot = load_robot(args.robot)
+    site = load_site(args.site)
+    pair_index(robot, args.pair)
+    output, json_path, text_path = _check_output(args.output, args.robot, args.site)
+    if args.fixes < 1:
+        raise InputError(f"--fixes: must be >= 1, got {args.fixes}")
+    qualities = args.quality or [4]
+    try:
+        reader = GnssReader(args.port, baudrate=args.baudrate)
+    except GnssError as error:
+        raise InputError(str(error)) from None
+    with reader:
+        try:
+            fixes, stats = reader.read_fixes(
+                args.fixes, qualities=frozenset(qualities), timeout_s=args.timeout_s,
+                max_differential_age_s=args.max_correction_age_s,
+            )
+        except GnssError as error:
+            raise Refusal(str(error)) from None
+    fix = average_fixes(fixes)
+    result = calibrate_pair_from_gps(
+        robot, site, args.pair, fix, antenna_height_m=args.antenna_height_m, heading_deg=args.heading_deg,
+        crossbar_length_m=args.crossbar_length_m, max_misalignment_deg=args.max_misalignment_deg,
+    )
+    payload = gps_report(result)
+    payload["reader"] = {"port": args.port, "seen": stats.summary(), "bad_checksums": stats.bad_checksums,
+                         "stale": stats.stale, "accepted_quality": [quality_name(q) for q in qualities]}
+    text = gps_report_text(result) + f"\n  receiver: {stats.summary()}"
+    header = (
+        f"Calibrated by `rdcr calibrate gps` at {_stamp()}: {args.pair} from {fix.count} GNSS fixes on {args.port}\n"
+        f"pole-top sigma {', '.join(f'{s * 1e3:.0f}' for s in result.pole.sigma_m)} mm (x, y, z)"
+    )
+    save_robot(result.robot, output, header=header)
+    _write_reports(json_path, text_path, payload, text)
+    payload["output"] = str(output)
+    return CommandResult(payload, f"{text}\nwrote {output}", files=[str(output), str(json_path), str(text_path)])
+
+
+def _suggest(args: argparse.Namespace) -> CommandResult:
+    robot = load_robot(args.robot)
+    measurements = load_measurements(args.measurements) if args.measurements else None
+    region = None if args.site is None else load_site(args.site).search_area_m
+    ground_z = 0.0
+    if measurements is not None and measurements.surveyed:
+        ground_z = float(np.median([p.position_m[2] for p in measurements.surveyed]))
+    if args.spacing_m <= 0:
+        raise InputError(f"--spacing-m: must be > 0, got {args.spacing_m}")
+    candidates = candidate_points(robot, region, ground_z, args.spacing_m)
+    suggestion = suggest_ground_points(
+        robot, measurements, count=args.count, use_priors=not args.no_priors, candidates_m=candidates
+    )
+    payload = suggestion_report(suggestion)
+    payload["candidates"] = len(candidates)
+    return CommandResult(payload, suggestion_text(suggestion))
+
+
+def _parse_heading(text: str) -> tuple[str, float]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected TRUCK/WINCH=DEGREES, got {text!r}")
+    return key, finite_float(value)
+
+
+def _align(args: argparse.Namespace) -> CommandResult:
+    robot = load_robot(args.robot)
+    headings = dict(args.heading or [])
+    if not headings:
+        headings = {pair.key: pair.pole.heading_deg for pair in robot.pairs
+                    if pair.pole is not None and pair.pole.heading_deg is not None}
+    if not headings:
+        raise InputError("no crossbar heading: give --heading TRUCK/WINCH=DEG (or heading_deg in the pole priors)")
+    for key in headings:
+        pair_index(robot, key)
+    position = np.array(args.at if args.at is not None else [*robot.virtual_pulleys_m[:, :2].mean(axis=0), 3.0])
+    turns = align_crossbars(robot, headings, args.platform_yaw_deg)
+    misalignment = np.zeros(robot.pair_count)
+    for turn in turns:
+        misalignment[robot.keys.index(turn.key)] = -turn.rotation_deg  # misaligned by minus the needed turn
+    pose = platform_rotation(robot, misalignment, position)
+    sensitivity = misalignment_sensitivity(robot, position)
+    payload = {
+        "position_m": position.tolist(),
+        "crossbars": [
+            {"pair": t.key, "heading_deg": t.heading_deg, "side_bearing_deg": t.side_bearing_deg,
+             "rotate_deg": t.rotation_deg}
+            for t in turns
+        ],
+        "platform_rotation_now": {"roll_deg": pose.roll_deg, "pitch_deg": pose.pitch_deg, "yaw_deg": pose.yaw_deg,
+                                  "rotation_deg": pose.rotation_deg,
+                                  "offset_mm": ((pose.position_m - position) * 1e3).tolist()},
+        "rotation_per_degree": {key: {"rotation_deg": float(s[0]), "yaw_deg": float(s[1])}
+                                for key, s in zip(robot.keys, sensitivity, strict=True)},
+    }
+    lines = [f"crossbar alignment (platform yaw {args.platform_yaw_deg:g} deg), quoted at "
+             f"({position[0]:.1f}, {position[1]:.1f}, {position[2]:.1f}) m:"]
+    for turn in turns:
+        per = sensitivity[robot.keys.index(turn.key)]
+        lines.append(
+            f"  {turn.key:<10} heading {turn.heading_deg:6.1f} deg, side {turn.side_bearing_deg:6.1f} deg: turn "
+            f"{turn.rotation_deg:+6.2f} deg (clockwise positive); 1 deg off rotates the platform {per[0]:.2f} deg "
+            f"({per[1]:+.2f} deg yaw)"
+        )
+    lines.append(
+        f"  as they stand the platform would turn {pose.rotation_deg:.2f} deg (roll {pose.roll_deg:+.2f}, pitch "
+        f"{pose.pitch_deg:+.2f}, yaw {pose.yaw_deg:+.2f}) and move "
+        f"{np.linalg.norm(pose.position_m - position) * 1e3:.0f} mm"
+    )
+    return CommandResult(payload, "\n".join(lines))
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `rdcr calibrate` and its subcommands."""
+    group = subparsers.add_parser("calibrate", help="calibrate the pole tops (ground points, GNSS), align crossbars")
+    commands = group.add_subparsers(dest="calibrate_command", metavar="SUBCOMMAND", parser_class=type(group))
+
+    ground = commands.add_parser("ground", help="pole tops from pair lengths read at surveyed ground points")
+    ground.add_argument("robot", help="robot file (its pole tables are the crew's priors)")
+    ground.add_argument("measurements", help="measurement file (MEASUREMENTS.toml)")
+    ground.add_argument("-o", "--output", required=True, help="calibrated robot file to write (must not exist)")
+    ground.add_argument("--drop", action="append", metavar="NAME", help="leave out a point (repeatable)")
+    ground.add_argument("--no-priors", action="store_true", help="ignore the pole priors of the robot file")
+    ground.add_argument("--accept-outliers", action="store_true", help="write even if a point fails the test")
+    ground.set_defaults(handler=_ground)
+
+    gps = commands.add_parser("gps", help="one pole top from the GNSS receiver on it")
+    gps.add_argument("robot")
+    gps.add_argument("site", help="site file (its frame converts WGS-84 to local)")
+    gps.add_argument("--port", required=True, help="pyserial URL of the receiver, e.g. /dev/ttyUSB0")
+    gps.add_argument("--pair", required=True, help="which pair's pole carries the receiver: TRUCK/WINCH")
+    gps.add_argument("-o", "--output", required=True)
+    gps.add_argument("--fixes", type=int, default=DEFAULT_FIXES, help=f"fixes to average (default {DEFAULT_FIXES})")
+    gps.add_argument("--quality", type=int, action="append", help="accepted GGA fix quality (default 4, RTK fixed)")
+    gps.add_argument("--timeout-s", type=finite_float, default=DEFAULT_GNSS_TIMEOUT_S)
+    gps.add_argument("--baudrate", type=int, default=115200)
+    gps.add_argument("--max-correction-age-s", type=finite_float, default=30.0,
+                     help="reject RTK/DGPS fixes with older corrections")
+    gps.add_argument("--antenna-height-m", type=finite_float, default=0.0,
+                     help="antenna phase centre above the pulleys' exit height")
+    gps.add_argument("--heading-deg", type=finite_float, default=None,
+                     help="crossbar bearing, pulley 1 -> 2, clockwise from north (default: pole prior)")
+    gps.add_argument("--crossbar-length-m", type=finite_float, default=None)
+    gps.add_argument("--max-misalignment-deg", type=finite_float, default=DEFAULT_MAX_MISALIGNMENT_DEG)
+    gps.set_defaults(handler=_gps)
+
+    suggest = commands.add_parser("suggest", help="where to put the next ground points")
+    suggest.add_argument("robot")
+    suggest.add_argument("measurements", nargs="?", help="the points measured so far (optional)")
+    suggest.add_argument("--count", type=int, default=3)
+    suggest.add_argument("--site", help="site file: candidates inside its search area")
+    suggest.add_argument("--spacing-m", type=finite_float, default=DEFAULT_CANDIDATE_SPACING_M)
+    suggest.add_argument("--no-priors", action="store_true")
+    suggest.set_defaults(handler=_suggest)
+
+    align = commands.add_parser("align", help="how far to turn each crossbar; what misalignment does")
+    align.add_argument("robot")
+    align.add_argument("--heading", type=_parse_heading, action="append", metavar="TRUCK/WINCH=DEG",
+                       help="measured crossbar bearing (repeatable; default: the pole priors)")
+    align.add_argument("--platform-yaw-deg", type=finite_float, default=0.0)
+    align.add_argument("--at", type=finite_float, nargs=3, metavar=("X", "Y", "Z"),
+                       help="where to quote the platform rotation (default: centre, 3 m up)")
+    align.set_defaults(handler=_align)
+
+    def _missing(_: argparse.Namespace) -> CommandResult:
+        raise InputError("rdcr calibrate: choose a subcommand: ground, gps, suggest, align")
+
+    group.set_defaults(handler=_missing)
