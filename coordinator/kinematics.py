@@ -63,7 +63,8 @@ def trilaterate(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Intersect three spheres per row, closed form; never raises.
 
-    ``centres_m`` (N, 3, 3) or (3, 3), ``radii_m`` (N, 3) or (3,). ``root`` picks the intersection
+    ``centres_m`` (N, 3, 3), or (3, 3) shared by every row (the frame is then computed once),
+    ``radii_m`` (N, 3) or (3,). ``root`` picks the intersection
     with the lower or upper world z. Returns ``(points (N, 3), miss_m (N,))`` where ``miss_m`` is 0
     when the spheres meet, else how much the radii fall short of meeting at the radical centre
     (the point returned in that case).
@@ -74,6 +75,7 @@ def trilaterate(
     radii = np.asarray(radii_m, dtype=float).reshape(-1, 3)
     c1, c2, c3 = centres[:, 0], centres[:, 1], centres[:, 2]
     r1, r2, r3 = radii[:, 0], radii[:, 1], radii[:, 2]
+    # The frame (ex, ey, ez, d, i, j) has one row per centre triple: 1 when shared, else N.
     d12 = c2 - c1
     d = np.linalg.norm(d12, axis=1)
     ex = d12 / d[:, None]
@@ -125,8 +127,7 @@ def forward_kinematics(
     if np.any(lengths <= 0):
         raise ForwardKinematicsError("cable lengths must be positive")
     centres = robot.virtual_pulleys_m
-    first_three = np.broadcast_to(centres[:3], (len(lengths), 3, 3))
-    points, miss = trilaterate(first_three, lengths[:, :3])
+    points, miss = trilaterate(centres[:3], lengths[:, :3])
     if robot.pair_count == 3:
         worst = int(np.argmax(miss))
         if miss[worst] > tolerance_m:
