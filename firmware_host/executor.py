@@ -29,6 +29,7 @@ from firmware_host.state import HomingRecord, HomingStore, check_homing
 log = logging.getLogger(__name__)
 
 _TORQUELESS_GUARDS = ("drive_fault", "sto")
+_TORQUELESS_STATES = (State.SWITCH_ON_DISABLED.value, State.FAULT.value, "unknown (no TPDO yet)")
 # EMCY codes that name a more specific guard than "emcy"
 _EMCY_GUARDS = {od.EMCY_STO: "sto", od.EMCY_ENCODER: "encoder_jump", od.EMCY_HEARTBEAT: "heartbeat",
                 od.EMCY_FOLLOWING_ERROR: "following_error"}
@@ -166,7 +167,8 @@ class WinchExecutor:
         with self._cond:
             if self.mode in (Mode.RUNNING, Mode.ENABLING, Mode.RELEASING, Mode.HOMING):
                 self._set_mode(Mode.BRAKING)
-        self._wait(lambda: self.mode is Mode.OFF, timeout_s, "disable")
+        self._wait(lambda: self.mode is Mode.OFF and self._drive_state_name() in _TORQUELESS_STATES, timeout_s,
+                   "disable")
 
     def fault_reset(self, timeout_s: float = 2.0) -> None:
         """Operator command: clear the latched fault and, if the drive is in FAULT, reset it (edge)."""
@@ -413,7 +415,7 @@ class WinchExecutor:
                 self._set_mode(Mode.BRAKING)
             return od.CW_ENABLE_OPERATION, self._hold_counts
         if mode is Mode.RUNNING:
-            return od.CW_ENABLE_OPERATION, self._step_running(t_s, period_s)
+            return od.CW_ENABLE_OPERATION, self._step_running(t_s)
         if mode is Mode.HOMING:
             return self._step_homing(fb, t_s, elapsed), hold
         if mode is Mode.QUICK_STOPPING:
@@ -439,7 +441,7 @@ class WinchExecutor:
         controlword = od.controlword_towards_enabled(state) if state else None
         return (od.CW_SHUTDOWN if controlword is None else controlword), hold
 
-    def _step_running(self, t_s: float, period_s: float) -> int:
+    def _step_running(self, t_s: float) -> int:
         source = self._source
         sp: Setpoint | None = None
         if source is not None:
@@ -452,7 +454,7 @@ class WinchExecutor:
                         type(source).__name__)
             self._source = self._stop_ramp(t_s)
             sp = self._source.sample(t_s)
-        trip = self.guards.check_setpoint(sp, period_s, self.homed)
+        trip = self.guards.check_setpoint(sp, t_s, self.homed)
         if trip is not None:
             self._trip(trip, t_s)
             if self.mode is not Mode.RUNNING:

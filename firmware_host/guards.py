@@ -37,30 +37,33 @@ class WinchGuards:
         self.winch = winch
         self.model = model
         self._previous: Setpoint | None = None
+        self._previous_t_s: float | None = None
         self._previous_position: int | None = None
         self._previous_sequence = 0
         self._cycles_without_tpdo = 0
 
     def reset_motion(self) -> None:
         """Forget the previous setpoint (a new source starts from rest or its own state)."""
-        self._previous = None
+        self._previous = self._previous_t_s = None
 
     def reset_position(self) -> None:
         """Forget the previous position (after homing moved the encoder reference)."""
         self._previous_position = None
 
-    def check_setpoint(self, sp: Setpoint, period_s: float, homed: bool) -> Trip | None:
-        """Limits on a setpoint about to be sent."""
+    def check_setpoint(self, sp: Setpoint, t_s: float, homed: bool) -> Trip | None:
+        """Limits on a setpoint about to be sent at time ``t_s`` (rates use the real time between samples)."""
         lim = self.winch.limits
         name = self.winch.name
         previous, self._previous = self._previous, sp
+        previous_t_s, self._previous_t_s = self._previous_t_s, t_s
+        period_s = t_s - previous_t_s if previous_t_s is not None else 0.0
         if homed and not lim.min_length_m <= sp.length_m <= lim.max_length_m:
             return Trip("length_limit", f"winch {name}: setpoint length {sp.length_m:.3f} m outside "
                         f"[{lim.min_length_m}, {lim.max_length_m}] m")
         if abs(sp.rate_mps) > lim.max_speed_mps * _SPEED_MARGIN:
             return Trip("speed_limit", f"winch {name}: setpoint speed {sp.rate_mps:.3f} m/s exceeds "
                         f"{lim.max_speed_mps} m/s")
-        if previous is not None:
+        if previous is not None and period_s > 0.0:
             step_speed = abs(sp.length_m - previous.length_m) / period_s
             if step_speed > lim.max_speed_mps * _SPEED_MARGIN + 1e-6:
                 return Trip("speed_limit", f"winch {name}: setpoint moved {sp.length_m - previous.length_m:+.4f} m "

@@ -1,0 +1,191 @@
+"""The truck agent against the emulated drive on a virtual bus: boot, enable, CSP tracking, homing and
+its persistence across agent restarts, jog with its dead-man lease, brake before disable."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import can
+import pytest
+from truck_helpers import hil_truck, make_config, wait_for
+
+from firmware_host import cia402 as od
+from firmware_host.agent import TruckAgent
+from firmware_host.executor import MotionRefused
+from firmware_host.setpoints import Setpoint
+from hil.world import World
+
+
+@dataclasses.dataclass
+class CosineMove:
+    """A fleet-like trajectory: smooth move of ``distance_m`` over ``duration_s`` from ``t0_s``, then nothing."""
+
+    start_m: float
+    distance_m: float
+    t0_s: float
+    duration_s: float
+    needs_homing: bool = True
+
+    def sample(self, t_s: float) -> Setpoint | None:
+        tau = (t_s - self.t0_s) / self.duration_s
+        if tau > 1.0:
+            return None
+        tau = max(tau, 0.0)
+        w = math.pi / self.duration_s
+        return Setpoint(self.start_m + self.distance_m * (1 - math.cos(math.pi * tau)) / 2,
+                        self.distance_m * w * math.sin(math.pi * tau) / 2)
+
+
+def test_boot_configures_and_verifies_the_drive(tmp_path: Path) -> None:
+    config = make_config(tmp_path)
+    with hil_truck(config, enable=False) as (world, agent):
+        drive = world.drive("t1", "w1")
+        assert drive.read(od.MODES_DISPLAY) == od.MODE_CSP
+        assert drive.read(od.INTERPOLATION_PERIOD, 1) == 4 and drive.read(od.INTERPOLATION_PERIOD, 2) == -3
+        assert drive.read(od.CONSUMER_HEARTBEAT, 1) == (127 << 16) | 250
+        assert drive.read(od.ABORT_CONNECTION_OPTION) == 1
+        assert drive.read(od.TPDO_MAP, 0) == 3 and drive.read(od.RPDO_MAP, 0) == 2
+        status = agent.executor("w1").status()
+        assert status.mode == "off" and status.brake_engaged and not status.homed
+        assert status.unhomed_reason == "never homed"
+
+
+def test_boot_fails_clearly_without_a_drive(tmp_path: Path) -> None:
+    agent = TruckAgent(make_config(tmp_path))
+    try:
+        with pytest.raises(Exception, match="winch w1: no boot-up from node 1"):
+            agent.start(boot_timeout_s=0.3)
+    finally:
+        agent.close()
+
+
+def test_enable_releases_brake_and_disable_brakes_first(tmp_path: Path) -> None:
+    with hil_truck(make_config(tmp_path)) as (world, agent):
+        drive = world.drive("t1", "w1")
+        executor = agent.executor("w1")
+        assert drive.state is od.State.OPERATION_ENABLED and not drive.brake_engaged
+        before = drive.position_counts
+        executor.disable()
+        assert drive.brake_engaged and drive.state is od.State.SWITCH_ON_DISABLED
+        wait_for(lambda: executor.status().drive_state == "SWITCH ON DISABLED", 1.0, "disabled feedback")
+        assert drive.position_counts == before  # the load did not drop
+        executor.enable()
+        assert not drive.brake_engaged
+
+
+def test_motion_refused_while_unhomed_jog_allowed(tmp_path: Path) -> None:
+    with hil_truck(make_config(tmp_path)) as (_, agent):
+        executor = agent.executor("w1")
+        with pytest.raises(MotionRefused, match=r"unhomed .*never homed.*only jog"):
+            executor.set_source(CosineMove(10.0, 1.0, agent.clock.now(), 1.0))
+        start = executor.status().length_m
+        with pytest.raises(MotionRefused, match="outside the unhomed jog range"):
+            executor.jog_by(0.6)
+        with pytest.raises(MotionRefused, match="exceeds the limit"):
+            executor.jog(1.5)
+        executor.jog_by(-0.3)
+        wait_for(executor.settled, 3.0, "incremental jog")
+        wait_for(lambda: abs(executor.status().length_m - (start - 0.3)) < 1e-3, 1.0, "jog target reached")
+
+
+@pytest.mark.parametrize("method", ["set_position", "switch"])
+def test_homing_methods(tmp_path: Path, method: str) -> None:
+    def mutate(data: dict) -> None:
+        data["winches"]["w1"]["homing"]["method"] = method
+        data["winches"]["w1"]["homing"]["search_speed_mps"] = 0.2
+
+    config = make_config(tmp_path, mutate=mutate)
+    with hil_truck(config, start_offset_m=-0.1) as (world, agent):
+        executor = agent.executor("w1")
+        length_m = executor.home(timeout_s=5.0)
+        status = executor.status()
+        assert status.homed and status.unhomed_reason is None
+        assert length_m == pytest.approx(10.0, abs=2e-4)  # the known length (where the switch sits)
+        record = agent.executors["w1"].store.load("w1")
+        assert record is not None and record.token == world.drive("t1", "w1").read(od.POSITION_REFERENCE_TOKEN)
+        if method == "switch":  # the drive travelled to the switch, 0.1 m further out
+            assert status.mode == "running"
+
+
+def test_csp_tracks_a_trajectory_source_then_holds(tmp_path: Path) -> None:
+    with hil_truck(make_config(tmp_path)) as (_, agent):
+        executor = agent.executor("w1")
+        executor.home()
+        move = CosineMove(10.0, 1.5, agent.clock.now() + 0.05, 3.0)
+        executor.set_source(move)
+        worst = 0.0
+        while agent.clock.now() < move.t0_s + move.duration_s:
+            status = executor.status()
+            expected = move.sample(agent.clock.now())
+            if expected is not None:
+                worst = max(worst, abs(status.length_m - expected.length_m))
+            assert status.fault is None, status.fault
+        wait_for(executor.settled, 2.0, "hold after the trajectory ran out")
+        final = executor.status()
+        assert final.length_m == pytest.approx(11.5, abs=2e-3)
+        assert worst < 0.02  # one or two cycles of lag at up to 0.79 m/s
+        assert final.tension_n == pytest.approx(400.0, rel=0.05)
+
+
+def test_homing_persists_across_agent_restart_and_not_across_drive_reboot(tmp_path: Path) -> None:
+    config = make_config(tmp_path)
+    world = World("virtual")
+    try:
+        with hil_truck(config, world) as (_, agent):
+            agent.executor("w1").home()
+            agent.executor("w1").jog_by(0.4)
+            wait_for(agent.executor("w1").settled, 3.0, "jog")
+        with hil_truck(config, world, enable=False) as (_, agent):
+            status = agent.executor("w1").status()
+            assert status.homed, status.unhomed_reason
+            wait_for(lambda: abs(agent.executor("w1").status().length_m - 10.4) < 1e-3, 1.0, "same length")
+        world.inject("t1", "w1", "power_cycle")
+        with hil_truck(config, world, enable=False) as (_, agent):
+            status = agent.executor("w1").status()
+            assert not status.homed
+            assert "rebooted or its encoder lost position" in status.unhomed_reason
+    finally:
+        world.stop()
+
+
+def test_homing_lost_with_a_different_drive(tmp_path: Path) -> None:
+    config = make_config(tmp_path)
+    with hil_truck(config) as (_, agent):
+        agent.executor("w1").home()
+    other = World("virtual")  # same bus name, a fresh drive (identity serial 1, token 0)
+    try:
+        with hil_truck(config, other, enable=False) as (_, agent):
+            assert "rebooted or its encoder lost position" in agent.executor("w1").status().unhomed_reason
+    finally:
+        other.stop()
+
+
+def test_jog_dead_man_stops_without_refresh(tmp_path: Path) -> None:
+    with hil_truck(make_config(tmp_path)) as (_, agent):
+        executor = agent.executor("w1")
+        executor.home()
+        start = executor.status().length_m
+        for _ in range(5):  # operator holds the button for ~0.5 s, refreshing every 0.1 s
+            executor.jog(0.5)
+            refresh_at = agent.clock.now() + 0.1
+            wait_for(lambda at=refresh_at: agent.clock.now() > at, 1.0, "refresh period")
+        released = agent.clock.now()
+        wait_for(executor.settled, 2.0, "dead-man stop")
+        stopped_at = agent.clock.now()
+        moved = executor.status().length_m - start
+        assert 0.1 < moved < 0.5 * (0.5 + 0.3) + 0.1  # moved, and not beyond lease + stop ramp
+        assert stopped_at - released < 0.3 + 0.6 + 0.2  # lease + ramp (+ scheduling)
+        assert executor.status().fault is None
+
+
+def test_black_box_records_the_session(tmp_path: Path) -> None:
+    config = make_config(tmp_path)
+    with hil_truck(config) as (_, agent):
+        agent.executor("w1").jog_by(0.05)
+        wait_for(agent.executor("w1").settled, 2.0, "jog")
+    files = list((tmp_path / "blackbox").glob("t1-*.blf"))
+    assert files
+    ids = {msg.arbitration_id for path in files for msg in can.BLFReader(str(path))}
+    assert {0x000, 0x080, 0x181, 0x201, 0x601, 0x581, 0x701, 0x77F} <= ids
