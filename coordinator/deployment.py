@@ -1,0 +1,616 @@
+"""Deployment planning: where to park the trucks so the robot's workspace covers a site's search area.
+
+The planner places one pole top per cable pair (truck position + pole height) and heads each
+crossbar along its pair's attachment vector, so every pair stays a parallelogram and the
+end-effector keeps its orientation. Truck i sits on a ray from the search area's centroid, near the
+direction its pair's attachment side faces (the side faces its truck)::
+
+    truck_i = centroid + offset + r_i (cos(phi_i + delta_i), sin(phi_i + delta_i))
+
+Coverage is judged on sample points of the search area at the working height, with the area
+buffered outward by ``margin_m``: a point is covered when the cables hold the end-effector there
+under gravity (and each given external wrench) with every tension inside the robot file's window
+shrunk by ``tension_margin_n``, and every cable length inside its file limits (coordinator.statics
+and coordinator.kinematics do the physics). The smallest normalised margin over the points is a
+continuous function of the placement, which lets scipy's differential evolution minimise the truck
+polygon's perimeter subject to full coverage; a bisection on the placement's scale then tightens the
+result on the fine sample set. When no placement covers the area, a second search maximises the
+covered fraction, and the plan says what is left out and why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import NonlinearConstraint, minimize
+
+from coordinator.errors import InputError, Refusal
+from coordinator.kinematics import inverse_kinematics
+from coordinator.robot import Pair, Robot, parse_robot, robot_to_dict
+from coordinator.site import distance_to_polygon_m, polygon_area_m2, polygon_contains, validate_polygon
+from coordinator.statics import Wrench, cable_tensions
+
+# Lengths enter the margin per this many metres (tensions per the platform's weight).
+LENGTH_MARGIN_SCALE_M = 10.0
+# Sample counts: the optimiser's coarse set and the final check's fine set (interior grid points).
+OPTIMISER_SAMPLES = 120
+CHECK_SAMPLES = 900
+# How far a truck may turn off its pair's facing direction, and the search box of the offset.
+MAX_TURN_RAD = math.radians(50.0)
+# Why a point is not covered, in the order of the margin columns.
+LIMIT_NAMES = ("slack cable (tension below minimum)", "tension above maximum", "cable too short", "cable too long")
+_UNSOLVABLE_MARGIN = -10.0
+# Seeds on the facing rays: (factor on the least clear radius, turn in degrees); local searches run.
+SEED_RAYS = ((1.0, 0.0), (1.3, 0.0), (1.7, 0.0), (1.3, 25.0), (1.3, -25.0))
+LOCAL_SEARCHES = 2
+# The partial-coverage search: scales tried for its start, and the margin over which a point counts half.
+PARTIAL_START_SCALES = (0.4, 0.55, 0.7, 0.85, 1.0)
+PARTIAL_SMOOTHING = 0.02
+# How far the crew typically lands from a planned pole (the robot file's priors, for calibration);
+# a template's own sigmas take precedence.
+PLANNED_PRIOR_SIGMAS = {
+    "base_sigma_m": 1.0,
+    "top_height_sigma_m": 0.2,
+    "crossbar_length_sigma_m": 0.01,
+    "heading_sigma_deg": 3.0,
+}
+
+
+@dataclass(frozen=True)
+class NoParkZone:
+    """A polygon (local metres) where no truck may park: rubble, a crater, a road that must stay open."""
+
+    name: str
+    polygon_m: np.ndarray  # (k, 2) counter-clockwise
+
+
+@dataclass(frozen=True)
+class DeploymentRequest:
+    """What the planner must achieve; validated on construction (InputError naming the field)."""
+
+    area_m: np.ndarray  # (k, 2) search polygon, local metres
+    template: Robot  # end-effector, tension and length limits (its pulleys are ignored)
+    working_height_m: float  # height of the control point over the area
+    pole_height_m: float  # pulley height above the ground
+    crossbar_length_m: float  # pulley spacing on each crossbar
+    margin_m: float = 1.0  # the area is buffered outward by this much
+    tension_margin_n: float = 0.0  # every tension this far inside its window
+    wrenches: tuple[Wrench, ...] = ()  # external wrenches (wind, load) to hold besides gravity
+    no_park: tuple[NoParkZone, ...] = ()
+    clearance_m: float = 2.0  # least distance from a truck to the search area and to no-park zones
+    optimiser_samples: int = OPTIMISER_SAMPLES
+    check_samples: int = CHECK_SAMPLES
+    source: str = field(default="<request>", compare=False)
+
+    def __post_init__(self) -> None:
+        where = self.source
+        object.__setattr__(self, "area_m", validate_polygon(np.asarray(self.area_m).tolist(), where, "search area"))
+        for name in ("working_height_m", "pole_height_m", "crossbar_length_m", "margin_m", "tension_margin_n",
+                     "clearance_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+                raise InputError(f"{where}: {name} must be a finite number, got {value!r}")
+        if self.pole_height_m <= 0:
+            raise InputError(f"{where}: pole_height_m must be > 0, got {self.pole_height_m}")
+        top_z = self.pole_height_m - float(np.max(self.template.attachments_m[:, :, 2]))
+        if not 0 <= self.working_height_m < top_z:
+            raise InputError(
+                f"{where}: working_height_m must be in [0, {top_z:.2f}) m (below the virtual pulleys of "
+                f"{self.pole_height_m:g} m poles), got {self.working_height_m}"
+            )
+        for name in ("margin_m", "tension_margin_n", "clearance_m"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{where}: {name} must be >= 0, got {getattr(self, name)}")
+        for pair in self.template.pairs:
+            spacing_m = float(np.linalg.norm(pair.attachments_m[1] - pair.attachments_m[0]))
+            if abs(spacing_m - self.crossbar_length_m) > self.template.parallel_tolerance_m:
+                raise InputError(
+                    f"{where}: crossbar length {self.crossbar_length_m:g} m does not match pair {pair.key}'s "
+                    f"attachment spacing {spacing_m:.3f} m: the pair would not be a parallelogram"
+                )
+        bounds = self.template.tension_bounds_n()
+        if np.any(bounds[:, 0] + self.tension_margin_n >= bounds[:, 1] - self.tension_margin_n):
+            raise InputError(f"{where}: tension_margin_n {self.tension_margin_n:g} N leaves no tension window")
+        if min(self.optimiser_samples, self.check_samples) < 10:
+            raise InputError(f"{where}: sample counts must be >= 10")
+
+    @property
+    def pair_count(self) -> int:
+        """Number of trucks (one pair each)."""
+        return self.template.pair_count
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """How well one placement covers the search area."""
+
+    fraction: float  # of the search area's samples that are covered
+    covered_with_margin: bool  # every sample of the buffered area is covered
+    worst_margin: float  # smallest normalised margin over the buffered samples (< 0: some uncovered)
+    uncovered_m: np.ndarray  # (K, 2) search-area samples that are not covered
+    uncovered_area_m2: float
+    limit_counts: dict[str, int]  # why the uncovered samples fail, by limit
+    max_length_m: float  # longest pair length over the covered samples
+    max_tension_n: float  # highest cable tension over the covered samples
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Trucks (pole bases) and the robot they make."""
+
+    trucks_m: np.ndarray  # (n, 2) pole bases, local metres, in the template's pair order
+    robot: Robot
+
+    @property
+    def perimeter_m(self) -> float:
+        """Perimeter of the truck polygon (trucks in angular order around their mean)."""
+        return polygon_perimeter_m(self.trucks_m)
+
+
+@dataclass(frozen=True)
+class DeploymentPlan:
+    """The planner's answer: the placement, its coverage and the rule-of-thumb comparison."""
+
+    request: DeploymentRequest
+    placement: Placement
+    coverage: Coverage
+    rule_of_thumb: Placement | None
+    rule_of_thumb_coverage: Coverage | None
+    evaluations: int
+    elapsed_s: float
+
+    @property
+    def covered(self) -> bool:
+        """Whether the whole buffered area is covered."""
+        return self.coverage.covered_with_margin
+
+
+# ----------------------------------------------------------------------------------------- geometry
+
+
+def polygon_perimeter_m(points_m: np.ndarray) -> float:
+    """Perimeter of the polygon through the points taken in angular order around their mean."""
+    points = np.asarray(points_m, dtype=float)[:, :2]
+    centre = points.mean(axis=0)
+    ordered = points[np.argsort(np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0]))]
+    return float(np.sum(np.linalg.norm(ordered - np.roll(ordered, -1, axis=0), axis=1)))
+
+
+def polygon_centroid_m(polygon_m: np.ndarray) -> np.ndarray:
+    """Area centroid (2,) of a simple polygon (k, 2)."""
+    x, y = polygon_m[:, 0], polygon_m[:, 1]
+    x1, y1 = np.roll(x, -1), np.roll(y, -1)
+    cross = x * y1 - x1 * y
+    area = polygon_area_m2(polygon_m)
+    return np.array([np.sum((x + x1) * cross), np.sum((y + y1) * cross)]) / (6.0 * area)
+
+
+def signed_distance_m(polygon_m: np.ndarray, points_m: np.ndarray) -> np.ndarray:
+    """Distance (N,) of points (N, 2) from the polygon: positive outside, negative inside."""
+    distance = distance_to_polygon_m(polygon_m, points_m)
+    return np.where(polygon_contains(polygon_m, points_m), -distance, distance)
+
+
+def buffer_outline_m(polygon_m: np.ndarray, margin_m: float, spacing_m: float | None = None) -> np.ndarray:
+    """Points (K, 2) in order along the polygon buffered outward by ``margin_m`` (its outline if 0).
+
+    Every edge is offset along its outward normal, with arcs around convex vertices; every point
+    lies within ``margin_m`` of the polygon. ``spacing_m`` defaults to 1/200 of the perimeter.
+    """
+    if spacing_m is None:
+        spacing_m = float(np.sum(np.linalg.norm(polygon_m - np.roll(polygon_m, -1, axis=0), axis=1))) / 200
+    points = []
+    count = len(polygon_m)
+    for k in range(count):
+        a, b = polygon_m[k], polygon_m[(k + 1) % count]
+        edge = b - a
+        length = float(np.linalg.norm(edge))
+        normal = np.array([edge[1], -edge[0]]) / length  # outward for a counter-clockwise polygon
+        steps = max(2, math.ceil(length / spacing_m) + 1)
+        for t in np.linspace(0.0, 1.0, steps):
+            points.append(a + t * edge + margin_m * normal)
+        if margin_m > 0:  # the arc around the next vertex, when it is convex
+            following = polygon_m[(k + 2) % count] - b
+            next_normal = np.array([following[1], -following[0]]) / np.linalg.norm(following)
+            start, stop = math.atan2(normal[1], normal[0]), math.atan2(next_normal[1], next_normal[0])
+            turn = (stop - start) % (2 * math.pi)
+            if 0 < turn < math.pi:
+                for angle in start + turn * np.linspace(0.0, 1.0, 5)[1:-1]:
+                    points.append(b + margin_m * np.array([math.cos(angle), math.sin(angle)]))
+    return np.array(points)
+
+
+def sample_area_m(polygon_m: np.ndarray, count: int) -> tuple[np.ndarray, float]:
+    """About ``count`` grid points (N, 2) inside the polygon and the area (m^2) each one stands for."""
+    area = polygon_area_m2(polygon_m)
+    spacing = math.sqrt(area / count)
+    lower, upper = polygon_m.min(axis=0), polygon_m.max(axis=0)
+    xs = np.arange(lower[0] + spacing / 2, upper[0], spacing)
+    ys = np.arange(lower[1] + spacing / 2, upper[1], spacing)
+    grid = np.column_stack([g.ravel() for g in np.meshgrid(xs, ys)]) if len(xs) and len(ys) else np.empty((0, 2))
+    inside = grid[polygon_contains(polygon_m, grid)] if len(grid) else grid
+    if len(inside) == 0:  # a sliver thinner than the grid: stand in with its vertices
+        inside = polygon_m.copy()
+    return inside, area / len(inside)
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Where coverage is judged: search-area points and the buffered outline, at the working height."""
+
+    area_m: np.ndarray  # (N, 3) inside the search area
+    cell_area_m2: float
+    check_m: np.ndarray  # (M, 3) area points followed by the buffered outline
+
+    @classmethod
+    def of(cls, request: DeploymentRequest, count: int) -> Samples:
+        """Samples of the request's area with about ``count`` interior points."""
+        inside, cell = sample_area_m(request.area_m, count)
+        ring = buffer_outline_m(request.area_m, request.margin_m, math.sqrt(cell))
+        height = request.working_height_m
+        area = np.column_stack([inside, np.full(len(inside), height)])
+        check = np.vstack([area, np.column_stack([ring, np.full(len(ring), height)])])
+        return cls(area, cell, check)
+
+
+# ----------------------------------------------------------------------------------------- placement
+
+
+def facing_angles_rad(template: Robot) -> np.ndarray:
+    """(n,) direction in the ground plane that each pair's attachment side faces (its truck's ray)."""
+    centres = template.attachments_m.mean(axis=1)[:, :2]
+    outward = centres - centres.mean(axis=0)
+    return np.arctan2(outward[:, 1], outward[:, 0])
+
+
+def place_robot(template: Robot, trucks_m: np.ndarray, pole_heights_m: np.ndarray | float,
+                crossbar_length_m: float) -> Robot:
+    """The template with pulleys on the given pole tops, crossbars along the attachment vectors.
+
+    Unvalidated (fast, for the optimiser); ``planned_robot`` makes the validated robot file.
+    """
+    heights = np.broadcast_to(np.asarray(pole_heights_m, dtype=float), (template.pair_count,))
+    pairs = []
+    for pair, truck, height in zip(template.pairs, np.asarray(trucks_m, dtype=float), heights, strict=True):
+        along = pair.attachments_m[1] - pair.attachments_m[0]
+        half = 0.5 * crossbar_length_m * along / np.linalg.norm(along)
+        top = np.array([truck[0], truck[1], height])
+        pairs.append(dataclasses.replace(pair, pulleys_m=np.array([top - half, top + half])))
+    return dataclasses.replace(template, pairs=tuple(pairs))
+
+
+def crossbar_bearing_deg(pair: Pair) -> float:
+    """Compass bearing (degrees clockwise from north, local y) of a crossbar, first pulley to second."""
+    along = pair.pulleys_m[1] - pair.pulleys_m[0]
+    return math.degrees(math.atan2(along[0], along[1])) % 360.0
+
+
+def planned_robot(template: Robot, trucks_m: np.ndarray, pole_height_m: float, crossbar_length_m: float,
+                  name: str) -> Robot:
+    """The validated robot file of a placement, with each pair's pole prior (base, height, crossbar, heading)."""
+    placed = place_robot(template, trucks_m, pole_height_m, crossbar_length_m)
+    data = robot_to_dict(placed)
+    data["name"] = name
+    for entry, pair, truck in zip(data["pair"], placed.pairs, trucks_m, strict=True):
+        pole = dict(PLANNED_PRIOR_SIGMAS) | dict(entry.get("pole", {}))
+        pole.update(
+            base_m=[float(truck[0]), float(truck[1]), 0.0],
+            top_height_m=float(pole_height_m),
+            crossbar_length_m=float(crossbar_length_m),
+            heading_deg=round(crossbar_bearing_deg(pair), 6),
+        )
+        entry["pole"] = pole
+    return parse_robot(data, source=f"<planned {name}>")
+
+
+# ----------------------------------------------------------------------------------------- coverage
+
+
+def limit_margins(request: DeploymentRequest, robot: Robot, points_m: np.ndarray) -> np.ndarray:
+    """(N, 4) normalised margins to each limit in LIMIT_NAMES (>= 0 where that limit holds).
+
+    Tension margins are per the platform's weight, the worst over gravity alone and each wrench;
+    length margins per LENGTH_MARGIN_SCALE_M. An unlimited length has an infinite margin.
+    """
+    bounds = robot.tension_bounds_n()
+    window = bounds + np.array([request.tension_margin_n, -request.tension_margin_n])
+    margins = np.full((len(points_m), 4), np.inf)
+    for wrench in (None, *request.wrenches):
+        tension = cable_tensions(robot, points_m, wrench, window).tension_n  # (N, n, 2)
+        slack = (tension - window[None, :, 0, None]).min(axis=(1, 2)) / robot.weight_n
+        overload = (window[None, :, 1, None] - tension).min(axis=(1, 2)) / robot.weight_n
+        margins[:, 0] = np.minimum(margins[:, 0], slack)
+        margins[:, 1] = np.minimum(margins[:, 1], overload)
+    lengths = inverse_kinematics(robot, points_m)
+    for k, pair in enumerate(robot.pairs):
+        if pair.min_length_m is not None:
+            margins[:, 2] = np.minimum(margins[:, 2], (lengths[:, k] - pair.min_length_m) / LENGTH_MARGIN_SCALE_M)
+        if pair.max_length_m is not None:
+            margins[:, 3] = np.minimum(margins[:, 3], (pair.max_length_m - lengths[:, k]) / LENGTH_MARGIN_SCALE_M)
+    return np.nan_to_num(margins, nan=_UNSOLVABLE_MARGIN, posinf=np.inf, neginf=_UNSOLVABLE_MARGIN)
+
+
+def point_margin(request: DeploymentRequest, robot: Robot, points_m: np.ndarray) -> np.ndarray:
+    """(N,) smallest normalised margin to any limit: >= 0 where the point is covered."""
+    return limit_margins(request, robot, points_m).min(axis=1)
+
+
+def evaluate_coverage(request: DeploymentRequest, robot: Robot, samples: Samples) -> Coverage:
+    """Coverage of the search area by one robot (placement), on the given samples."""
+    margins = limit_margins(request, robot, samples.check_m)
+    margin = margins.min(axis=1)
+    area_count = len(samples.area_m)
+    covered = margin[:area_count] >= 0
+    reasons = np.argmin(margins[:area_count][~covered], axis=1)
+    counts = {LIMIT_NAMES[k]: int(np.count_nonzero(reasons == k)) for k in range(4) if np.any(reasons == k)}
+    held = samples.area_m[covered]
+    if len(held):
+        max_length = float(inverse_kinematics(robot, held).max())
+        max_tension = float(cable_tensions(robot, held).tension_n.max())
+    else:
+        max_length = max_tension = math.nan
+    return Coverage(
+        fraction=float(np.count_nonzero(covered)) / area_count,
+        covered_with_margin=bool(np.all(margin >= 0)),
+        worst_margin=float(margin.min()),
+        uncovered_m=samples.area_m[~covered, :2],
+        uncovered_area_m2=float(np.count_nonzero(~covered)) * samples.cell_area_m2,
+        limit_counts=counts,
+        max_length_m=max_length,
+        max_tension_n=max_tension,
+    )
+
+
+def parking_clearance_m(request: DeploymentRequest, trucks_m: np.ndarray) -> float:
+    """Smallest distance of a truck from the search area and the no-park zones, less the clearance."""
+    trucks = np.asarray(trucks_m, dtype=float)[:, :2]
+    worst = float(np.min(signed_distance_m(request.area_m, trucks)))
+    for zone in request.no_park:
+        worst = min(worst, float(np.min(signed_distance_m(zone.polygon_m, trucks))))
+    return worst - request.clearance_m
+
+
+# ----------------------------------------------------------------------------------------- rule of thumb
+
+
+def midpoint_triangle_trucks_m(request: DeploymentRequest, normal_angles_rad: np.ndarray) -> np.ndarray | None:
+    """The 3 trucks whose midpoint triangle is the smallest holding the buffered area, with given side normals.
+
+    The midpoint triangle's side facing truck i is parallel to the truck triangle's side opposite i;
+    with outward normal n_i, pushing each side to the buffered area's extreme along n_i gives the
+    smallest such triangle, and the trucks are its vertices mirrored through its centroid at twice
+    the distance. None when the normals do not close a triangle around the area.
+    """
+    normals = np.column_stack([np.cos(normal_angles_rad), np.sin(normal_angles_rad)])
+    support = np.max(request.area_m @ normals.T, axis=0) + request.margin_m  # (3,)
+    vertices = []
+    for i in range(3):
+        j, k = [m for m in range(3) if m != i]
+        matrix = np.array([normals[j], normals[k]])
+        if abs(np.linalg.det(matrix)) < 1e-9:
+            return None
+        vertex = np.linalg.solve(matrix, support[[j, k]])
+        if normals[i] @ vertex >= support[i]:  # the opposite vertex must lie inside side i
+            return None
+        vertices.append(vertex)
+    midpoint_triangle = np.array(vertices)  # vertex i is opposite the side facing truck i
+    centroid = midpoint_triangle.mean(axis=0)
+    return centroid - 2.0 * (midpoint_triangle - centroid)
+
+
+def rule_of_thumb_trucks_m(request: DeploymentRequest) -> np.ndarray | None:
+    """The paper's rule of thumb turned around: the trucks on their pairs' facing directions whose
+    midpoint triangle (the rule's workspace) just holds the buffered area. Only for 3 trucks (else None).
+    """
+    if request.pair_count != 3:
+        return None
+    return midpoint_triangle_trucks_m(request, facing_angles_rad(request.template))
+
+
+def fitted_rule_of_thumb_trucks_m(request: DeploymentRequest) -> np.ndarray | None:
+    """The rule of thumb with each side's normal turned (up to MAX_TURN_RAD) to the smallest truck perimeter.
+
+    A cheap, physics-free seed that fits the triangle to elongated areas. Only for 3 trucks.
+    """
+    if request.pair_count != 3:
+        return None
+    facing = facing_angles_rad(request.template)
+
+    def perimeter(turn: np.ndarray) -> float:
+        trucks = midpoint_triangle_trucks_m(request, facing + np.clip(turn, -MAX_TURN_RAD, MAX_TURN_RAD))
+        return math.inf if trucks is None else polygon_perimeter_m(trucks)
+
+    result = minimize(perimeter, np.zeros(3), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-3})
+    return midpoint_triangle_trucks_m(request, facing + np.clip(result.x, -MAX_TURN_RAD, MAX_TURN_RAD))
+
+
+# ----------------------------------------------------------------------------------------- planning
+
+
+class _Evaluator:
+    """Maps optimiser parameters (radius and turn of each truck on its ray) to placements; counts evaluations."""
+
+    def __init__(self, request: DeploymentRequest) -> None:
+        self.request = request
+        self.count = 0
+        self.centre = polygon_centroid_m(request.area_m)
+        self.angles = facing_angles_rad(request.template)
+        self.reach_m = float(np.max(np.linalg.norm(request.area_m - self.centre, axis=1))) + request.margin_m
+
+    def bounds(self) -> list[tuple[float, float]]:
+        n = self.request.pair_count
+        lengths = [p.max_length_m for p in self.request.template.pairs if p.max_length_m is not None]
+        far = min(lengths) + self.reach_m if lengths else 6.0 * self.reach_m
+        radius = (0.3 * self.reach_m, max(far, 1.5 * self.reach_m + self.request.clearance_m))
+        return [radius] * n + [(-MAX_TURN_RAD, MAX_TURN_RAD)] * n
+
+    def trucks(self, x: np.ndarray) -> np.ndarray:
+        n = self.request.pair_count
+        angle = self.angles + x[n:]
+        return self.centre + x[:n, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+
+    def parameters(self, trucks_m: np.ndarray) -> np.ndarray:
+        offset = np.asarray(trucks_m, dtype=float) - self.centre
+        turn = (np.arctan2(offset[:, 1], offset[:, 0]) - self.angles + math.pi) % (2 * math.pi) - math.pi
+        return np.concatenate([np.linalg.norm(offset, axis=1), turn])
+
+    def robot(self, trucks_m: np.ndarray, pole_heights_m: np.ndarray | float | None = None) -> Robot:
+        self.count += 1
+        heights = self.request.pole_height_m if pole_heights_m is None else pole_heights_m
+        return place_robot(self.request.template, trucks_m, heights, self.request.crossbar_length_m)
+
+    def margins(self, trucks_m: np.ndarray, points_m: np.ndarray) -> np.ndarray:
+        return point_margin(self.request, self.robot(trucks_m), points_m)
+
+    def feasible(self, trucks_m: np.ndarray, samples: Samples) -> bool:
+        return (parking_clearance_m(self.request, trucks_m) >= 0
+                and float(self.margins(trucks_m, samples.check_m).min()) >= 0)
+
+    def seeds(self) -> list[np.ndarray]:
+        """Starting placements: the rule of thumb and its fitted form (3 trucks), then trucks on their rays
+        (straight or turned) at 1 to 1.7 times the least distance that parks them clear of the area.
+        """
+        seeds = [trucks for trucks in (rule_of_thumb_trucks_m(self.request),
+                                       fitted_rule_of_thumb_trucks_m(self.request)) if trucks is not None]
+        n = self.request.pair_count
+        for factor, turn_deg in SEED_RAYS:
+            angle = self.angles + math.radians(turn_deg)
+            normals = np.column_stack([np.cos(angle), np.sin(angle)])
+            support = np.max((self.request.area_m - self.centre) @ normals.T, axis=0)
+            radius = factor * (support + self.request.margin_m + self.request.clearance_m)
+            seeds.append(self.trucks(np.concatenate([radius, np.full(n, math.radians(turn_deg))])))
+        return seeds
+
+
+def _tighten(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples, steps: int = 12) -> np.ndarray | None:
+    """Scale the truck polygon about its mean to the smallest scale still covering (None if none found)."""
+    centre = trucks_m.mean(axis=0)
+
+    def scaled(factor: float) -> np.ndarray:
+        return centre + factor * (trucks_m - centre)
+
+    low, high = 0.5, 1.0
+    if not evaluator.feasible(trucks_m, samples):
+        for grow in (1.1, 1.25, 1.5, 2.0):
+            if evaluator.feasible(scaled(grow), samples):
+                low, high = high, grow
+                break
+            high = grow
+        else:
+            return None
+    for _ in range(steps):
+        middle = 0.5 * (low + high)
+        if evaluator.feasible(scaled(middle), samples):
+            high = middle
+        else:
+            low = middle
+    return scaled(high)
+
+
+def _shrink_locally(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples) -> np.ndarray | None:
+    """COBYLA from a placement: the smallest perimeter with coverage and parking clearance (None if not met)."""
+    points = samples.check_m
+    n = evaluator.request.pair_count
+    # Radii in metres, turns in metres of arc at the area's reach: similar steps for both.
+    scale = np.concatenate([np.ones(n), np.full(n, 1.0 / evaluator.reach_m)])
+
+    def trucks(y: np.ndarray) -> np.ndarray:
+        return evaluator.trucks(y * scale)
+
+    def constraint(y: np.ndarray) -> np.ndarray:
+        placed = trucks(y)
+        return np.array([parking_clearance_m(evaluator.request, placed),
+                         float(evaluator.margins(placed, points).min()) * LENGTH_MARGIN_SCALE_M])
+
+    bounds = np.array(evaluator.bounds()) / scale[:, None]
+    result = minimize(
+        lambda y: polygon_perimeter_m(trucks(y)),
+        np.clip(evaluator.parameters(trucks_m) / scale, bounds[:, 0], bounds[:, 1]),
+        method="COBYLA",
+        bounds=bounds,
+        constraints=NonlinearConstraint(constraint, 0.0, np.inf),
+        options={"maxiter": 400, "rhobeg": 0.05 * evaluator.reach_m, "tol": 1e-3},
+    )
+    return trucks(result.x) if np.all(constraint(result.x) >= 0) else None
+
+
+def _scaled(trucks_m: np.ndarray, factor: float) -> np.ndarray:
+    centre = trucks_m.mean(axis=0)
+    return centre + factor * (trucks_m - centre)
+
+
+def _best_partial(evaluator: _Evaluator, seeds: list[np.ndarray], samples: Samples) -> np.ndarray:
+    """The placement with the largest covered fraction that parks every truck legally."""
+    request = evaluator.request
+
+    def fraction(trucks_m: np.ndarray) -> float:
+        if parking_clearance_m(request, trucks_m) < 0:
+            return -1.0
+        return float(np.mean(evaluator.margins(trucks_m, samples.area_m) >= 0))
+
+    def smooth_fraction(x: np.ndarray) -> float:
+        margin = evaluator.margins(evaluator.trucks(x), samples.area_m)
+        return -float(np.mean(0.5 * (1.0 + np.tanh(margin / PARTIAL_SMOOTHING))))
+
+    best, best_fraction = None, -1.0
+    for seed in seeds:
+        start = max((_scaled(seed, factor) for factor in PARTIAL_START_SCALES), key=fraction)
+        result = minimize(
+            smooth_fraction,
+            np.clip(evaluator.parameters(start), *np.array(evaluator.bounds()).T),
+            method="COBYLA",
+            bounds=evaluator.bounds(),
+            constraints=NonlinearConstraint(lambda x: parking_clearance_m(request, evaluator.trucks(x)), 0.0, np.inf),
+            options={"maxiter": 300, "rhobeg": 0.05 * evaluator.reach_m, "tol": 1e-3},
+        )
+        for candidate in (start, evaluator.trucks(result.x)):
+            covered = fraction(candidate)
+            if covered > best_fraction:
+                best, best_fraction = candidate, covered
+    if best is None or best_fraction < 0:
+        raise Refusal(
+            f"{request.source}: found no parking spot for every truck outside the search area and the "
+            f"no-park zones with {request.clearance_m:g} m clearance"
+        )
+    return best
+
+
+def plan_deployment(request: DeploymentRequest, name: str | None = None) -> DeploymentPlan:
+    """Plan truck positions and crossbar headings for the request (see the module docstring)."""
+    started = time.perf_counter()
+    evaluator = _Evaluator(request)
+    coarse = Samples.of(request, request.optimiser_samples)
+    fine = Samples.of(request, request.check_samples)
+    seeds = evaluator.seeds()
+    # Rank the seeds: covering ones (tightened) by perimeter first, then the others by their worst margin.
+    ranked = []
+    for seed in seeds:
+        covering = _tighten(evaluator, seed, coarse)
+        if covering is not None:
+            ranked.append(((0, polygon_perimeter_m(covering)), covering, True))
+        else:
+            ranked.append(((1, -float(evaluator.margins(seed, coarse.check_m).min())), seed, False))
+    ranked.sort(key=lambda entry: entry[0])
+    best: np.ndarray | None = None
+    for _, origin, covers in ranked[:LOCAL_SEARCHES]:
+        shrunk = _shrink_locally(evaluator, origin, coarse)
+        shrunk = origin if shrunk is None and covers else shrunk
+        candidate = None if shrunk is None else _tighten(evaluator, shrunk, fine)
+        if candidate is not None and (best is None or polygon_perimeter_m(candidate) < polygon_perimeter_m(best)):
+            best = candidate
+    trucks = best if best is not None else _best_partial(evaluator, seeds, coarse)
+    robot = planned_robot(request.template, trucks, request.pole_height_m, request.crossbar_length_m,
+                          name or f"{request.template.name}-planned")
+    coverage = evaluate_coverage(request, robot, fine)
+    rule_trucks = rule_of_thumb_trucks_m(request)
+    rule_placement = rule_coverage = None
+    if rule_trucks is not None:
+        rule_robot = evaluator.robot(rule_trucks)
+        rule_placement = Placement(rule_trucks, rule_robot)
+        rule_coverage = evaluate_coverage(request, rule_robot, fine)
+    return DeploymentPlan(request, Placement(trucks, robot), coverage, rule_placement, rule_coverage,
+                          evaluator.count, time.perf_counter() - started)
