@@ -26,6 +26,8 @@ from coordinator.statics import equilibrium_feasible
 # A weak prior (sigma 100 m) that keeps an undetermined information matrix invertible in the greedy search.
 _REGULARISATION_SIGMA_M = 100.0
 DEFAULT_CANDIDATE_SPACING_M = 2.0
+# Candidates keep this distance from the edge of the static-equilibrium workspace (cables stay well taut).
+DEFAULT_WORKSPACE_MARGIN_M = 1.0
 # The default candidate region: the pole tops' horizontal polygon shrunk about its centre.
 _DEFAULT_REGION_SCALE = 0.9
 
@@ -73,9 +75,10 @@ def candidate_points(
     region_m: np.ndarray | None = None,
     ground_z_m: float = 0.0,
     spacing_m: float = DEFAULT_CANDIDATE_SPACING_M,
+    margin_m: float = DEFAULT_WORKSPACE_MARGIN_M,
 ) -> np.ndarray:
     """Ground points (N, 3) on a grid inside ``region_m`` (polygon (k, 2), default: inside the pole tops)
-    where the end-effector can be held (static equilibrium with taut cables)."""
+    where the end-effector can be held (static equilibrium with taut cables), ``margin_m`` inside its edge."""
     if region_m is None:
         tops = robot.pulleys_m.mean(axis=1)[:, :2]
         centre = tops.mean(axis=0)
@@ -86,7 +89,11 @@ def candidate_points(
     ys = np.arange(low[1], high[1] + 1e-9, spacing_m)
     grid = np.array([[x, y, ground_z_m] for y in ys for x in xs])
     grid = grid[polygon_contains(region_m, grid)]
-    return grid[equilibrium_feasible(robot, grid)] if len(grid) else grid
+    steps = np.array([[0.0, 0.0, 0.0], [margin_m, 0, 0], [-margin_m, 0, 0], [0, margin_m, 0], [0, -margin_m, 0]])
+    if len(grid) == 0:
+        return grid
+    held = equilibrium_feasible(robot, (grid[:, None, :] + steps[None, :, :]).reshape(-1, 3))
+    return grid[held.reshape(len(grid), len(steps)).all(axis=1)]
 
 
 @dataclass(frozen=True)
@@ -113,14 +120,56 @@ def greedy_design(
     gains = point_information(virtual_m, candidates_m, length_sigma_m, survey_sigma_m)
     information = base_information.copy()
     chosen: list[SuggestedPoint] = []
-    for _ in range(count):
+    taken: list[int] = []
+    for _ in range(min(count, len(candidates_m))):
         sigmas = pole_top_sigmas_m(information[None] + gains)  # (c, n)
-        score = sigmas.max(axis=1) + 1e-6 * sigmas.sum(axis=1)
-        best = int(np.argmin(score))
+        scores = _worst_score(information[None] + gains)
+        scores[taken] = np.inf  # each ground point once
+        best = int(np.argmin(scores))
+        taken.append(best)
         information = information + gains[best]
         worst = int(np.argmax(sigmas[best]))
         chosen.append(SuggestedPoint(candidates_m[best].copy(), float(sigmas[best, worst]), robot.keys[worst]))
     return chosen
+
+
+def _worst_score(information: np.ndarray) -> np.ndarray:
+    sigmas = pole_top_sigmas_m(information)
+    return sigmas.max(axis=-1) + 1e-6 * sigmas.sum(axis=-1)
+
+
+def exchange_design(
+    robot: Robot,
+    virtual_m: np.ndarray,
+    base_information: np.ndarray,
+    candidates_m: np.ndarray,
+    count: int,
+    length_sigma_m: float,
+    survey_sigma_m: np.ndarray,
+    max_sweeps: int = 10,
+) -> tuple[np.ndarray, float]:
+    """A set of ``count`` candidates (count, 3) and its worst bound: greedy, then Fedorov exchange until no
+    single swap lowers the worst pole top's bound (a better set than greedy, in no particular order)."""
+    chosen = greedy_design(robot, virtual_m, base_information, candidates_m, count, length_sigma_m, survey_sigma_m)
+    if not chosen:
+        return np.zeros((0, 3)), math.nan
+    gains = point_information(virtual_m, candidates_m, length_sigma_m, survey_sigma_m)
+    index = [int(np.flatnonzero(np.all(candidates_m == point.position_m, axis=1))[0]) for point in chosen]
+    count = len(index)
+    best = float(_worst_score(base_information + gains[index].sum(axis=0)))
+    for _ in range(max_sweeps):
+        improved = False
+        for slot in range(count):
+            others = base_information + gains[index[:slot] + index[slot + 1 :]].sum(axis=0)
+            scores = _worst_score(others[None] + gains)
+            scores[index[:slot] + index[slot + 1 :]] = np.inf
+            candidate = int(np.argmin(scores))
+            if scores[candidate] < best * (1.0 - 1e-9):
+                index[slot], best, improved = candidate, float(scores[candidate]), True
+        if not improved:
+            break
+    final = pole_top_sigmas_m(base_information + gains[index].sum(axis=0))
+    return candidates_m[index].copy(), float(final.max())
 
 
 def design_information(
@@ -148,8 +197,6 @@ def placement_inflation(
     given = pole_top_sigmas_m(design_information(robot, virtual_m, ground_m, length_sigma_m, survey_sigma_m,
                                                  use_priors))
     base = design_information(robot, virtual_m, np.zeros((0, 3)), length_sigma_m, survey_sigma_m, use_priors)
-    reference = greedy_design(robot, virtual_m, base, candidates_m, len(ground_m), length_sigma_m, survey_sigma_m)
-    if not reference:
-        return math.nan, math.nan, robot.keys[int(np.argmax(given))]
-    reference_m = reference[-1].worst_sigma_after_m
+    _, reference_m = exchange_design(robot, virtual_m, base, candidates_m, len(ground_m), length_sigma_m,
+                                     survey_sigma_m)
     return float(given.max()) / reference_m, reference_m, robot.keys[int(np.argmax(given))]
