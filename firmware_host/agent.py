@@ -27,7 +27,9 @@ from firmware_host.config import TruckConfig, TruckConfigError, load_truck_confi
 from firmware_host.control_loop import ControlLoop, ErrorFrameListener
 from firmware_host.drive import CanNetwork, DriveError, DriveLink
 from firmware_host.executor import MotionRefused, WinchExecutor, WinchStatus
+from firmware_host.keys import KeyFileError
 from firmware_host.state import HomingStore
+from firmware_host.zenoh_session import ZenohConfigError
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +113,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--duration", type=float, default=None, help="run this many seconds (default: forever)")
     parser.add_argument("--report-period", type=float, default=1.0, help="seconds between status lines")
     parser.add_argument("--no-enable", action="store_true", help="boot and report only, do not enable")
+    fleet = parser.add_argument_group("fleet link (join the coordinator over Zenoh)")
+    fleet.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                       help="coordinator endpoint, e.g. tcp/10.0.0.1:7447 (repeatable)")
+    fleet.add_argument("--site", help="site name (the key expression prefix rdcr/<site>/...)")
+    fleet.add_argument("--keys", help="the site's command key file")
+    fleet.add_argument("--clock-offset", type=float, default=0.0, help="HIL: offset of this truck's clock, s")
+    fleet.add_argument("--clock-drift-ppm", type=float, default=0.0, help="HIL: drift of this truck's clock")
     args = parser.parse_args(argv)
+    if args.connect and not (args.site and args.keys):
+        parser.error("--connect needs --site and --keys")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s")
     world = None
     try:
@@ -120,18 +131,23 @@ def main(argv: list[str] | None = None) -> None:
             from hil.world import start_hil_for
 
             world, config = start_hil_for(config)
-        agent = TruckAgent(config)
+        agent = TruckAgent(config, clock=Clock(args.clock_offset, args.clock_drift_ppm))
     except (TruckConfigError, BusUnavailable) as error:
         print(f"rdcr-agent: error: {error}", file=sys.stderr)
         sys.exit(2)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     code = 0
+    link = None
     try:
         agent.start()
         if not args.no_enable:
             for executor in agent.executors.values():
                 executor.enable()
+        if args.connect:
+            from firmware_host.fleet_link import join_fleet
+
+            link = join_fleet(agent, args.connect, args.site, args.keys)
         while not stop.wait(args.report_period):
             print(status_json(agent), flush=True)
             if args.duration is not None and agent.clock.now() >= args.duration:
@@ -139,10 +155,19 @@ def main(argv: list[str] | None = None) -> None:
     except (DriveError, MotionRefused) as error:
         print(f"rdcr-agent: error: {error}", file=sys.stderr)
         code = 3
+    except (KeyFileError, ZenohConfigError) as error:
+        print(f"rdcr-agent: error: {error}", file=sys.stderr)
+        code = 2
     except KeyboardInterrupt:
         pass
     finally:
+        if link is not None:
+            link.close()
         agent.close()
         if world is not None:
             world.stop()
     sys.exit(code)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,261 @@
+"""The truck's side of the fleet link: signed commands in, telemetry, presence and faults out, over Zenoh.
+
+``TruckFleetLink(agent, session, site, keyring)`` joins a running ``TruckAgent`` to the fleet:
+
+- a liveliness token on ``rdcr/<site>/truck/<id>/presence`` and a ``Presence`` heartbeat carrying the
+  winch limits of the truck file;
+- ``Telemetry`` of every winch at ``telemetry_period_s`` and a ``Fault`` message on every change;
+- a clock queryable answering ``ClockRequest`` with the truck clock's receive and reply times;
+- the command subscriber: every payload goes through ``CommandVerifier`` (signature, freshness,
+  replay, schema); rejected ones are counted and logged, never raised. Accepted commands drive the
+  executors: trajectory chunks become a ``TrajectoryPlayback`` per winch, ``Authority`` grants,
+  extends or pulls in its authority, ``Stop`` ends it now, ``EStop`` ends it and latches until
+  ``Reset``, ``Jog`` and ``Home`` act on one winch.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import threading
+from typing import Any
+
+import zenoh
+
+from firmware_host import protocol as p
+from firmware_host.agent import TruckAgent
+from firmware_host.drive import DriveError
+from firmware_host.executor import MotionRefused, WinchStatus
+from firmware_host.keys import Keyring, load_keyring
+from firmware_host.playback import PlaybackError, TrajectoryPlayback
+from firmware_host.trajectory import TrajectoryError
+from firmware_host.zenoh_session import open_session
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TELEMETRY_PERIOD_S = 0.04
+
+
+class TruckFleetLink:
+    """Connects one truck agent to the coordinator over an open Zenoh session."""
+
+    def __init__(self, agent: TruckAgent, session: zenoh.Session, site: str, keyring: Keyring, *,
+                 telemetry_period_s: float = DEFAULT_TELEMETRY_PERIOD_S,
+                 heartbeat_period_s: float = p.DEFAULT_HEARTBEAT_PERIOD_S, software: str = "") -> None:
+        self.agent = agent
+        self.session = session
+        self.site = site
+        self.truck = agent.config.truck_id
+        self.clock = agent.clock
+        self.telemetry_period_s = telemetry_period_s
+        self.heartbeat_period_s = heartbeat_period_s
+        self.software = software
+        self.outbox = p.Outbox(self.truck, clock=self.clock.now)
+        self.verifier = p.CommandVerifier(keyring, clock=self.clock.now)
+        self.owns_session = False
+        self.robot_hash = ""
+        self.estop_latched = False
+        self.playbacks: dict[str, TrajectoryPlayback] = {}
+        self._lock = threading.Lock()
+        self._jobs = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdcr-fleet-job")
+        self._stopping = threading.Event()
+        self._reported_faults: dict[str, str] = {}
+        self._keys = {leaf: p.truck_key(site, self.truck, leaf)
+                      for leaf in ("command", "telemetry", "presence", "clock", "fault")}
+        self._declared: list[Any] = []
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._thread = threading.Thread(target=self._report_loop, name="rdcr-fleet-report", daemon=True)
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> None:
+        """Declare the token, publishers, clock queryable and command subscriber; start reporting."""
+        for leaf in ("telemetry", "presence", "fault"):
+            self._publishers[leaf] = self.session.declare_publisher(self._keys[leaf])
+        self._declared.append(self.session.declare_queryable(self._keys["clock"], self._on_clock_query))
+        self._declared.append(self.session.declare_subscriber(self._keys["command"], self._on_command))
+        self._declared.append(self.session.liveliness().declare_token(self._keys["presence"]))
+        self._publish_presence()
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop reporting and undeclare everything (the agent itself is closed by its owner)."""
+        self._stopping.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        for entity in reversed(self._declared + list(self._publishers.values())):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as error:
+                log.debug("undeclare: %s", error)
+        self._declared.clear()
+        self._publishers.clear()
+        self._jobs.shutdown(wait=False, cancel_futures=True)
+        if self.owns_session:
+            self.session.close()
+
+    # --- reports -------------------------------------------------------------------------------
+    def _put(self, leaf: str, body: Any) -> None:
+        self._publishers[leaf].put(self.outbox.pack(self._keys[leaf], body))
+
+    def _publish_presence(self) -> None:
+        winches = []
+        for name, winch in self.agent.config.winches.items():
+            lim = winch.limits
+            winches.append(p.WinchLimits(name, lim.min_length_m, lim.max_length_m, lim.max_speed_mps,
+                                         lim.max_accel_mps2, lim.min_tension_n, lim.max_tension_n))
+        self._put("presence", p.Presence(self.truck, winches, self.heartbeat_period_s, self.robot_hash,
+                                         self.software))
+
+    def _winch_telemetry(self, status: WinchStatus) -> p.WinchTelemetry:
+        playback = self.playbacks.get(status.winch)
+        fault = f"{status.fault.guard}: {status.fault.reason}" if status.fault else ""
+        if self.estop_latched and not fault:
+            fault = "estop: latched until reset"
+        return p.WinchTelemetry(
+            status.winch, status.length_m, status.speed_mps, status.tension_n,
+            status.drive_state if status.mode == "running" else f"{status.drive_state} ({status.mode})",
+            status.homed, fault, playback.authority_until_s if playback else None,
+        )
+
+    def _publish_telemetry(self) -> None:
+        statuses = self.agent.status()
+        move_id = next((pb.move_id for pb in self.playbacks.values()), "")
+        self._put("telemetry", p.Telemetry(self.truck, [self._winch_telemetry(s) for s in statuses], move_id,
+                                           self.robot_hash))
+        for status in statuses:
+            text = f"{status.fault.guard}: {status.fault.reason}" if status.fault else ""
+            if self._reported_faults.get(status.winch, "") != text:
+                self._reported_faults[status.winch] = text
+                code = status.fault.guard if status.fault else "cleared"
+                self._put("fault", p.Fault(self.truck, status.winch, code, text or "fault cleared", bool(text)))
+
+    def _report_loop(self) -> None:
+        next_presence_s = self.clock.now() + self.heartbeat_period_s
+        while not self._stopping.wait(self.telemetry_period_s):
+            try:
+                self._publish_telemetry()
+                if self.clock.now() >= next_presence_s:
+                    next_presence_s += self.heartbeat_period_s
+                    self._publish_presence()
+            except (zenoh.ZError, p.ProtocolError, ValueError) as error:
+                log.error("truck %s: report failed: %s", self.truck, error)
+
+    def report_fault(self, winch: str, code: str, message: str) -> None:
+        """Publish a fault the link itself detected (a refused move, a late authority, ...)."""
+        log.error("truck %s winch %s: %s: %s", self.truck, winch or "-", code, message)
+        self._put("fault", p.Fault(self.truck, winch, code, message, True))
+
+    # --- clock ---------------------------------------------------------------------------------
+    def _on_clock_query(self, query: zenoh.Query) -> None:
+        received_s = self.clock.now()
+        try:
+            message = p.unpack(query.payload, str(query.key_expr), p.ClockRequest)
+        except p.ProtocolError as error:
+            log.warning("truck %s: bad clock request: %s", self.truck, error)
+            return
+        reply = p.ClockReply(message.body.t1_s, received_s, self.clock.now())
+        query.reply(self._keys["clock"], self.outbox.pack(self._keys["clock"], reply))
+
+    # --- commands ------------------------------------------------------------------------------
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        verdict = self.verifier.verify(sample.payload, str(sample.key_expr))
+        if not verdict.accepted:
+            log.warning("truck %s: command rejected (%s): %s", self.truck, verdict.reason, verdict.detail)
+            return
+        body = verdict.message.body
+        try:
+            self._dispatch(body)
+        except (PlaybackError, TrajectoryError, MotionRefused, DriveError, KeyError) as error:
+            winch = getattr(body, "winch", "")
+            self.report_fault(winch, f"{type(body).__struct_config__.tag}_refused", str(error))
+
+    def _dispatch(self, body: Any) -> None:
+        now_s = self.clock.now()
+        with self._lock:
+            if isinstance(body, p.SetModel):
+                self.robot_hash = body.robot_hash
+            elif isinstance(body, p.TrajectoryChunk):
+                self._on_chunk(body, now_s)
+            elif isinstance(body, p.Authority):
+                for playback in self._playbacks_of(body.move_id):
+                    playback.grant(body.until_s, body.ramp_s, now_s)
+            elif isinstance(body, p.Stop):
+                for playback in self._playbacks_of(body.move_id or None):
+                    playback.stop(now_s)
+            elif isinstance(body, p.EStop):
+                self.estop_latched = True
+                for playback in self.playbacks.values():
+                    playback.stop(now_s)
+                log.error("truck %s: e-stop latched: %s", self.truck, body.reason or "no reason given")
+            elif isinstance(body, p.Reset):
+                self.estop_latched = False
+                names = [body.winch] if body.winch else list(self.agent.executors)
+                for name in names:
+                    self._jobs.submit(self._reset_winch, name)
+            elif isinstance(body, p.Jog):
+                self._refuse_if_latched("jog")
+                self.agent.executor(body.winch).jog(body.rate_mps)
+            elif isinstance(body, p.Home):
+                self._refuse_if_latched("home")
+                self._jobs.submit(self._home_winch, body.winch, body.length_m)
+
+    def _refuse_if_latched(self, what: str) -> None:
+        if self.estop_latched:
+            raise MotionRefused(f"truck {self.truck}: {what} refused: e-stop latched until reset")
+
+    def _playbacks_of(self, move_id: str | None) -> list[TrajectoryPlayback]:
+        return [pb for pb in self.playbacks.values() if move_id is None or pb.move_id == move_id]
+
+    def _on_chunk(self, chunk: p.TrajectoryChunk, now_s: float) -> None:
+        self._refuse_if_latched(f"move {chunk.move_id}")
+        if not self.robot_hash or chunk.robot_hash != self.robot_hash:
+            told = self.robot_hash[:12] or "none yet"
+            raise PlaybackError(f"move {chunk.move_id}: computed for robot model {chunk.robot_hash[:12]}, "
+                                f"this truck was told to run {told}")
+        executor = self.agent.executor(chunk.winch)
+        playback = self.playbacks.get(chunk.winch)
+        if playback is None or playback.move_id != chunk.move_id:
+            if chunk.index != 0:
+                raise PlaybackError(f"move {chunk.move_id}: chunk {chunk.index} without its start")
+            if playback is not None and not playback.finished(now_s):
+                raise PlaybackError(f"move {chunk.move_id}: winch {chunk.winch} is still running move "
+                                    f"{playback.move_id}")
+            playback = TrajectoryPlayback(chunk.move_id, chunk.winch, chunk.robot_hash)
+            playback.add_chunk(chunk.t0_s, chunk.step_s, chunk.lengths_m, chunk.rates_mps, chunk.final)
+            executor.set_source(playback)
+            self.playbacks[chunk.winch] = playback
+            return
+        playback.add_chunk(chunk.t0_s, chunk.step_s, chunk.lengths_m, chunk.rates_mps, chunk.final)
+
+    def _reset_winch(self, name: str) -> None:
+        executor = self.agent.executor(name)
+        try:
+            if executor.fault is not None:
+                executor.fault_reset()
+            if executor.mode.value == "off":
+                executor.enable()
+        except (DriveError, MotionRefused) as error:
+            self.report_fault(name, "reset_failed", str(error))
+
+    def _home_winch(self, name: str, length_m: float) -> None:
+        executor = self.agent.executor(name)
+        known_m = executor.winch.homing.known_length_m
+        if abs(length_m - known_m) > 1e-3:
+            self.report_fault(name, "home_refused", f"home length {length_m:.3f} m differs from the truck file's "
+                                                    f"known length {known_m:.3f} m")
+            return
+        try:
+            executor.home()
+        except (DriveError, MotionRefused) as error:
+            self.report_fault(name, "home_failed", str(error))
+
+
+def join_fleet(agent: TruckAgent, connect: list[str], site: str, key_file: str) -> TruckFleetLink:
+    """Open the Zenoh session to the coordinator and start the fleet link of a started agent."""
+    keyring = load_keyring(key_file)
+    session = open_session(connect=connect)
+    link = TruckFleetLink(agent, session, site, keyring)
+    link.owns_session = True
+    link.start()
+    log.info("truck %s joined site %s via %s", agent.config.truck_id, site, ", ".join(connect))
+    return link

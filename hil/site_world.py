@@ -1,0 +1,153 @@
+"""The HIL world of a whole site: every truck's emulated drives plus the plant that couples them.
+
+``SiteWorld(robot, truck_configs)`` powers on each truck's drives (``hil.world.World``) with the shaft at
+the length that holds the platform at ``start_position_m``, then runs the plant at ``plant_hz``: it reads
+every drive's shaft position, converts it to the pair's free cable length (the drum's physical truth,
+``firmware_host.winch.CableModel``), settles the platform (``hil.plant.CablePlant``) and feeds each pair's
+tension back to its drive as load torque. The platform's true position is logged for path-deviation
+measurement.
+
+As a process (``python -m hil.site_world --robot R.toml --config T1.toml ...``) every truck's bus is its
+own slcan pseudo-terminal; it prints ``{"buses": {...}}`` and answers JSON lines on stdin like
+``hil.world`` plus ``{"query": "plant"}``; ``--plant-log FILE`` writes one JSON line per plant step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from coordinator.robot import Robot, load_robot
+from firmware_host.config import TruckConfig, load_truck_config
+from firmware_host.winch import CableModel
+from hil import world as single_world
+from hil.plant import CablePlant, PlantState
+
+DEFAULT_PLANT_HZ = 250.0
+
+
+class SiteWorld:
+    """Drives of every truck of a robot and the plant between them."""
+
+    def __init__(self, robot: Robot, configs: list[TruckConfig], transport: str = "slcan",
+                 start_position_m: tuple[float, float, float] = (0.0, 0.0, 1.0),
+                 plant_hz: float = DEFAULT_PLANT_HZ, plant_log: TextIO | None = None) -> None:
+        self.robot = robot
+        self.plant = CablePlant(robot)
+        self.world = single_world.World(transport)
+        self.plant_period_s = 1.0 / plant_hz
+        self._plant_log = plant_log
+        by_truck = {config.truck_id: config for config in configs}
+        missing = [pair.key for pair in robot.pairs if pair.truck not in by_truck
+                   or pair.winch not in by_truck[pair.truck].winches]
+        if missing:
+            raise ValueError(f"no truck file for pair(s) {', '.join(missing)}")
+        self.buses = {config.truck_id: self.world.add_truck(config) for config in configs}
+        self._pairs = [(self.world.drive(pair.truck, pair.winch),
+                        CableModel(by_truck[pair.truck].winches[pair.winch].drum)) for pair in robot.pairs]
+        # Each shaft starts where its pair holds the platform at the start position.
+        start_lengths = self.plant.lengths_for(np.asarray(start_position_m, dtype=float))
+        for (drive, model), length_m in zip(self._pairs, start_lengths, strict=True):
+            drive.motor_counts = model.counts(float(length_m))
+        self._rated_nm = [int(drive.read(0x6076)) / 1000.0 for drive, _ in self._pairs]
+        self.state: PlantState = self.plant.settle(start_lengths)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="hil-plant", daemon=True)
+        self._thread.start()
+
+    def lengths_m(self) -> np.ndarray:
+        """The pairs' physical free lengths from the drives' shaft positions."""
+        return np.array([model.length_m(drive.motor_counts) for drive, model in self._pairs])
+
+    def step(self) -> PlantState:
+        """One plant step: settle on the current lengths and load every drive with its pair's tension."""
+        lengths = self.lengths_m()
+        state = self.plant.settle(lengths)
+        for (drive, model), tension_n, rated_nm in zip(self._pairs, state.pair_tension_n, self._rated_nm,
+                                                       strict=True):
+            drive.set_load_torque(model.torque_nm(float(tension_n), drive.motor_counts) / rated_nm * 1000.0)
+        with self._lock:
+            self.state = state
+        if self._plant_log is not None:
+            self._plant_log.write(json.dumps({"t_s": time.time(), "position_m": state.position_m.tolist(),
+                                              "tension_n": state.pair_tension_n.tolist(),
+                                              "lengths_m": lengths.tolist()}) + "\n")
+        return state
+
+    def _run(self) -> None:
+        next_s = time.monotonic()
+        while not self._stop.is_set():
+            self.step()
+            next_s += self.plant_period_s
+            delay = next_s - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_s = time.monotonic()
+
+    def plant_report(self) -> dict[str, Any]:
+        """The platform's true state, for tests and benchmarks."""
+        with self._lock:
+            state = self.state
+        return {"position_m": state.position_m.tolist(), "pair_tension_n": state.pair_tension_n.tolist(),
+                "slack": state.slack.tolist()}
+
+    def stop(self) -> None:
+        """Stop the plant and power off every drive."""
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.world.stop()
+
+
+def _serve(site: SiteWorld) -> None:
+    for line in sys.stdin:
+        if not line.strip():
+            continue
+        try:
+            request = json.loads(line)
+            if request.get("query") == "plant":
+                reply: dict[str, Any] = {"ok": True, "plant": site.plant_report()}
+            elif "query" in request:
+                drive = site.world.drive(request["truck"], request["winch"])
+                reply = {"ok": True, "drive": single_world.drive_report(drive)}
+            else:
+                site.world.inject(request["truck"], request["winch"], request["fault"], **request.get("params", {}))
+                reply = {"ok": True}
+        except (KeyError, ValueError, TypeError) as error:
+            reply = {"ok": False, "error": str(error)}
+        print(json.dumps(reply), flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the site's world as its own process until stdin closes."""
+    parser = argparse.ArgumentParser(prog="python -m hil.site_world", description="HIL world of a site")
+    parser.add_argument("--robot", required=True, help="robot file (the pairs and the platform)")
+    parser.add_argument("--config", action="append", required=True, help="truck file (repeatable)")
+    parser.add_argument("--transport", default="slcan", choices=("slcan", "virtual"))
+    parser.add_argument("--start", type=float, nargs=3, default=(0.0, 0.0, 1.0), metavar=("X", "Y", "Z"))
+    parser.add_argument("--plant-hz", type=float, default=DEFAULT_PLANT_HZ)
+    parser.add_argument("--plant-log", type=Path, default=None, help="JSON lines of the plant's true state")
+    args = parser.parse_args(argv)
+    log_file = args.plant_log.open("w", buffering=1) if args.plant_log else None
+    site = SiteWorld(load_robot(args.robot), [load_truck_config(path) for path in args.config], args.transport,
+                     tuple(args.start), args.plant_hz, log_file)
+    buses = {truck: {"interface": bus.interface, "channel": bus.channel} for truck, bus in site.buses.items()}
+    print(json.dumps({"buses": buses}), flush=True)
+    try:
+        _serve(site)
+    finally:
+        site.stop()
+        if log_file is not None:
+            log_file.close()
+
+
+if __name__ == "__main__":
+    main()

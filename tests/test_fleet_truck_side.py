@@ -1,0 +1,183 @@
+"""The truck side of the fleet, in one process: three real agents on the HIL plant, commanded over Zenoh.
+
+Every part is real (emulated CiA 402 drives on python-can virtual buses, the plant, the truck agents'
+control loops, their fleet links, Zenoh on loopback); the test plays the coordinator's part by
+signing the planner's chunks and authority with the site key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from coordinator.kinematics import inverse_kinematics
+from coordinator.planner import PlannerConfig, plan_chunks, plan_move
+from firmware_host import protocol as p
+from firmware_host.agent import TruckAgent
+from firmware_host.clock import Clock
+from firmware_host.config import load_truck_config
+from firmware_host.fleet_link import TruckFleetLink
+from firmware_host.keys import generate_key_file
+from firmware_host.zenoh_session import free_tcp_endpoint, open_session
+from hil.site_world import SiteWorld
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+SITE = "test-site"
+START = np.array([0.0, 0.0, 1.0])
+
+
+def _wait_for(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+@dataclasses.dataclass
+class TruckSide:
+    robot: object
+    world: SiteWorld
+    agents: dict[str, TruckAgent]
+    links: dict[str, TruckFleetLink]
+    coordinator: object  # zenoh session playing the coordinator
+    outbox: p.Outbox
+    clock: Clock
+    faults: list[p.Fault]
+
+    def send(self, truck: str, body) -> None:
+        key = p.truck_key(SITE, truck, "command")
+        self.coordinator.put(key, self.outbox.pack(key, body, time_s=self.clock.now()))
+
+    def deviation_m(self, start: np.ndarray, target: np.ndarray) -> float:
+        point = np.asarray(self.world.plant_report()["position_m"])
+        direction = (target - start) / np.linalg.norm(target - start)
+        offset = point - start
+        return float(np.linalg.norm(offset - (offset @ direction) * direction))
+
+
+@pytest.fixture
+def truck_side(paper_robot, tmp_path):
+    clock = Clock()
+    keyring = generate_key_file(tmp_path / "keys.toml", "k1")
+    start_lengths = inverse_kinematics(paper_robot, START)[0]
+    configs = []
+    for index, truck in enumerate(("t1", "t2", "t3")):
+        config = load_truck_config(EXAMPLES / f"truck-{truck}.toml")
+        winch = config.winches["w1"]
+        homing = dataclasses.replace(winch.homing, known_length_m=float(start_lengths[index]))
+        winch = dataclasses.replace(winch, cycle_hz=100.0, homing=homing)
+        configs.append(dataclasses.replace(config, winches={"w1": winch}, state_dir=tmp_path / f"state-{truck}",
+                                           blackbox_dir=None))
+    world = SiteWorld(paper_robot, configs, transport="virtual", start_position_m=tuple(START), plant_hz=200.0)
+    endpoint = free_tcp_endpoint()
+    coordinator = open_session(listen=[endpoint])
+    faults: list[p.Fault] = []
+    subscriber = coordinator.declare_subscriber(
+        p.truck_key(SITE, "*", "fault"),
+        lambda sample: faults.append(p.unpack(sample.payload, str(sample.key_expr)).body))
+    agents, links, sessions = {}, {}, []
+    try:
+        for config in configs:
+            agent = TruckAgent(dataclasses.replace(config, bus=world.buses[config.truck_id]), clock=clock)
+            agents[config.truck_id] = agent
+            agent.start()
+            executor = agent.executor("w1")
+            executor.enable()
+            executor.home()
+            session = open_session(connect=[endpoint])
+            sessions.append(session)
+            links[config.truck_id] = TruckFleetLink(agent, session, SITE, keyring)
+            links[config.truck_id].start()
+        outbox = p.Outbox("coordinator", keyring=keyring, clock=clock.now)
+        side = TruckSide(paper_robot, world, agents, links, coordinator, outbox, clock, faults)
+        for truck in links:
+            side.send(truck, p.SetModel(paper_robot.model_hash()))
+        _wait_for(lambda: all(link.robot_hash for link in links.values()), 10.0, "SetModel on every truck")
+        yield side
+    finally:
+        for link in links.values():
+            link.close()
+        for agent in agents.values():
+            agent.close()
+        for session in sessions:
+            session.close()
+        subscriber.undeclare()
+        coordinator.close()
+        world.stop()
+
+
+def _start_move(side: TruckSide, target: np.ndarray, authority_for_s: float | None) -> tuple[object, float]:
+    plan = plan_move(side.robot, START, target, PlannerConfig())
+    t0 = side.clock.now() + 0.4
+    for pair in side.robot.pairs:
+        for chunk in plan_chunks(plan, pair.key, "m1", t0):
+            side.send(pair.truck, chunk)
+    until = t0 + (plan.duration_s + 60.0 if authority_for_s is None else authority_for_s)
+    for pair in side.robot.pairs:
+        side.send(pair.truck, p.Authority("m1", until, plan.ramp_s))
+    return plan, t0
+
+
+@pytest.mark.timeout(90)
+def test_move_follows_the_straight_path_and_arrives(truck_side):
+    target = START + np.array([1.0, 0.5, 0.5])
+    plan, t0 = _start_move(truck_side, target, None)
+    worst = 0.0
+    while truck_side.clock.now() < t0 + plan.duration_s + 0.5:
+        worst = max(worst, truck_side.deviation_m(START, target))
+        time.sleep(0.02)
+    final = np.asarray(truck_side.world.plant_report()["position_m"])
+    assert np.linalg.norm(final - target) < 3e-3, final
+    assert worst < 5e-3
+    assert not [f for f in truck_side.faults if f.active]
+    assert all(link.verifier.counts[p.Reason.ACCEPTED] > 0 for link in truck_side.links.values())
+
+
+@pytest.mark.timeout(90)
+def test_lapsed_authority_stops_every_truck_on_the_path(truck_side):
+    target = START + np.array([2.0, 0.0, 0.0])
+    plan, t0 = _start_move(truck_side, target, authority_for_s=plan_duration_fraction(truck_side, target, 0.5))
+    stop_after_s = t0 + plan.duration_s + 1.0
+    worst = 0.0
+    while truck_side.clock.now() < stop_after_s:
+        worst = max(worst, truck_side.deviation_m(START, target))
+        time.sleep(0.02)
+    final = np.asarray(truck_side.world.plant_report()["position_m"])
+    travelled = (final - START) @ (target - START) / np.linalg.norm(target - START)
+    assert 0.2 < travelled < 1.9, travelled  # stopped part way, not at the target
+    assert worst < 5e-3
+    time.sleep(0.3)
+    still = np.asarray(truck_side.world.plant_report()["position_m"])
+    assert np.linalg.norm(still - final) < 1e-3  # and stays stopped
+
+
+def plan_duration_fraction(side: TruckSide, target: np.ndarray, fraction: float) -> float:
+    """Authority that lapses ``fraction`` of the way through the move's duration."""
+    return fraction * plan_move(side.robot, START, target, PlannerConfig()).duration_s
+
+
+@pytest.mark.timeout(60)
+def test_forged_and_wrong_model_commands_move_nothing(truck_side, tmp_path):
+    other = p.Outbox("intruder", keyring=generate_key_file(tmp_path / "other.toml", "k1"), clock=truck_side.clock.now)
+    target = START + np.array([1.0, 0.0, 0.0])
+    plan = plan_move(truck_side.robot, START, target, PlannerConfig())
+    t0 = truck_side.clock.now() + 0.3
+    key = p.truck_key(SITE, "t1", "command")
+    for chunk in plan_chunks(plan, "t1/w1", "forged", t0):
+        truck_side.coordinator.put(key, other.pack(key, chunk))
+    truck_side.coordinator.put(key, b"\x93not msgpack")
+    wrong = plan_chunks(plan, "t2/w1", "wrong", t0)[0]
+    truck_side.send("t2", msgspec.structs.replace(wrong, robot_hash="f" * 64))
+    _wait_for(lambda: truck_side.links["t1"].verifier.counts[p.Reason.BAD_MAC] >= 1, 10.0, "forged chunks rejected")
+    _wait_for(lambda: truck_side.links["t1"].verifier.counts[p.Reason.MALFORMED] >= 1, 10.0, "garbage rejected")
+    _wait_for(lambda: any(f.code == "trajectory_refused" for f in truck_side.faults), 10.0, "model mismatch fault")
+    assert "robot model" in next(f.message for f in truck_side.faults if f.code == "trajectory_refused")
+    time.sleep(0.5)
+    assert np.linalg.norm(np.asarray(truck_side.world.plant_report()["position_m"]) - START) < 2e-3
+    assert not truck_side.links["t1"].playbacks and not truck_side.links["t2"].playbacks
