@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,6 +12,7 @@ from coordinator.errors import InputError, Refusal
 from coordinator.kinematics import forward_kinematics
 from coordinator.planner import CablePlan, MotionLimits, PathRefusal, PlannerConfig, plan_chunks, plan_move, plan_path
 from firmware_host import protocol
+from firmware_host.setpoints import Setpoint
 from firmware_host.timescale import (
     latest_authority_s,
     path_time,
@@ -18,7 +20,7 @@ from firmware_host.timescale import (
     ramp_duration_s,
     ramp_extent_s,
 )
-from firmware_host.trajectory import HermiteTrajectory, TrajectoryError
+from firmware_host.trajectory import HermiteTrajectory, TrajectoryError, TrajectorySource
 
 START = np.array([0.0, 0.0, 2.0])
 LIMITS = MotionLimits(speed_mps=0.5, accel_mps2=0.4, jerk_mps3=1.5)
@@ -223,7 +225,7 @@ def test_chunks_cover_the_plan_in_the_truck_clock(paper_robot):
     assert trajectory.final and trajectory.chunks == len(chunks)
     pair = plan.pair_index("t2/w1")
     for k in range(0, len(plan.time_s), 7):
-        length, rate = trajectory.sample(to_truck_s(500.0 + plan.time_s[k]))
+        length, rate = dataclasses.astuple(trajectory.sample(to_truck_s(500.0 + plan.time_s[k])))
         assert length == pytest.approx(plan.lengths_m[k, pair], abs=1e-9)
         assert rate == pytest.approx(plan.rates_mps[k, pair] / (1 + drift), abs=1e-9)
     with pytest.raises(InputError, match="unknown pair"):
@@ -273,9 +275,13 @@ def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot):
     trajectories = [chunked_trajectory(plan, key, 0.0, float, 50) for key in plan.keys]
     authority = plan.duration_s / 2  # authority lapses while cruising
     wall = np.arange(authority - 0.5, authority + plan.ramp_s + 0.5, 0.005)
-    tau, tau_rate = path_time(wall, authority, plan.ramp_s)
-    samples = np.array([[trajectory.sample(float(s)) for trajectory in trajectories] for s in tau])
-    lengths, rates = samples[:, :, 0], samples[:, :, 1] * tau_rate[:, None]
+    sources = [TrajectorySource(trajectory) for trajectory in trajectories]
+    assert sources[0].sample(1.0) is None  # no authority yet
+    for source in sources:
+        source.grant(authority, plan.ramp_s)
+    samples = np.array([[(s.length_m, s.rate_mps) for s in (source.sample(float(t)) for source in sources)]
+                        for t in wall])
+    lengths, rates = samples[:, :, 0], samples[:, :, 1]
     positions = forward_kinematics(paper_robot, lengths).position_m
     assert np.max(distance_to_line(positions, START, target)) < 1e-6  # every truck on the same path
     speed = np.gradient(np.linalg.norm(positions - START, axis=1), wall)
@@ -297,11 +303,11 @@ def test_hermite_interpolation_accuracy_and_edges():
         part = t[first:first + 64]
         trajectory.add(float(part[0]), step, (3 + np.sin(part)).tolist(), np.cos(part).tolist())
     fine = np.linspace(0.0, t[-1], 3001)
-    values = np.array([trajectory.sample(float(x)) for x in fine])
+    values = np.array([dataclasses.astuple(trajectory.sample(float(x))) for x in fine])
     assert np.max(np.abs(values[:, 0] - (3 + np.sin(fine)))) < 1e-9  # O(h^4)
     assert np.max(np.abs(values[:, 1] - np.cos(fine))) < 1e-6  # O(h^3)
     assert trajectory.sample(-1e-6) is None and trajectory.sample(t[-1] + 1e-6) is None
-    assert trajectory.sample(float(t[-1])) == pytest.approx((3 + math.sin(t[-1]), math.cos(t[-1])))
+    assert trajectory.sample(float(t[-1])) == Setpoint(3 + math.sin(t[-1]), math.cos(t[-1]))
     assert HermiteTrajectory().sample(0.0) is None
 
 
@@ -318,6 +324,6 @@ def test_hermite_rejects_chunks_that_do_not_continue():
         trajectory.add(0.02, 0.01, [1.0, 1.0], [1.0])
     assert len(trajectory) == 2  # unchanged by the rejected chunks
     trajectory.add(0.0201, 0.0101, [1.0201], [1.0], final=True)  # a slightly different step: fine
-    assert trajectory.sample(0.015)[0] == pytest.approx(1.015, abs=1e-6)
+    assert trajectory.sample(0.015).length_m == pytest.approx(1.015, abs=1e-6)
     with pytest.raises(TrajectoryError, match="after the final"):
         trajectory.add(0.04, 0.01, [1.0], [1.0])
