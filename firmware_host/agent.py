@@ -14,6 +14,7 @@ import concurrent.futures
 import dataclasses
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -28,10 +29,14 @@ from firmware_host.control_loop import ControlLoop, ErrorFrameListener
 from firmware_host.drive import CanNetwork, DriveError, DriveLink
 from firmware_host.executor import MotionRefused, WinchExecutor, WinchStatus
 from firmware_host.keys import KeyFileError
+from firmware_host.sdnotify import ServiceNotifier
 from firmware_host.state import HomingStore
 from firmware_host.zenoh_session import ZenohConfigError
 
 log = logging.getLogger(__name__)
+
+DEFAULT_CONFIG = "/etc/rdcr/truck.toml"
+DEFAULT_KEYS = "/etc/rdcr/site-keys.toml"
 
 
 class TruckAgent:
@@ -76,6 +81,11 @@ class TruckAgent:
             raise KeyError(f"truck {self.config.truck_id} has no winch {winch!r}; "
                            f"known: {', '.join(self.executors)}") from None
 
+    def healthy(self, max_stall_s: float = 0.5) -> bool:
+        """True while the control cycle runs and its last cycle is at most ``max_stall_s`` old."""
+        last_s = self.loop.last_cycle_s
+        return self.loop.running and last_s is not None and self.clock.now() - last_s <= max_stall_s
+
     def status(self) -> list[WinchStatus]:
         return [executor.status() for executor in self.executors.values()]
 
@@ -105,19 +115,32 @@ def status_json(agent: TruckAgent) -> str:
                        "winches": [dataclasses.asdict(s) for s in agent.status()]})
 
 
+def status_line(agent: TruckAgent) -> str:
+    """The one-line status shown by ``systemctl status``."""
+    parts = []
+    for s in agent.status():
+        state = s.fault.guard if s.fault else s.mode
+        parts.append(f"{s.winch} {state} {s.length_m:.3f} m {'homed' if s.homed else 'unhomed'}")
+    return f"truck {agent.config.truck_id}: " + "; ".join(parts)
+
+
 def main(argv: list[str] | None = None) -> None:
     """``rdcr-agent --config TRUCK.toml``: enable, hold and report the truck's winches on stdout."""
     parser = argparse.ArgumentParser(prog="rdcr-agent", description=main.__doc__)
-    parser.add_argument("--config", required=True, help="truck file (TOML)")
+    parser.add_argument("--config", default=os.environ.get("RDCR_TRUCK_CONFIG", DEFAULT_CONFIG),
+                        help=f"truck file (TOML; default $RDCR_TRUCK_CONFIG or {DEFAULT_CONFIG})")
     parser.add_argument("--hil", action="store_true", help="run emulated drives behind the configured bus")
     parser.add_argument("--duration", type=float, default=None, help="run this many seconds (default: forever)")
     parser.add_argument("--report-period", type=float, default=1.0, help="seconds between status lines")
     parser.add_argument("--no-enable", action="store_true", help="boot and report only, do not enable")
     fleet = parser.add_argument_group("fleet link (join the coordinator over Zenoh)")
-    fleet.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                       help="coordinator endpoint, e.g. tcp/10.0.0.1:7447 (repeatable)")
-    fleet.add_argument("--site", help="site name (the key expression prefix rdcr/<site>/...)")
-    fleet.add_argument("--keys", help="the site's command key file")
+    fleet.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       default=[e for e in os.environ.get("RDCR_CONNECT", "").split(",") if e],
+                       help="coordinator endpoint, e.g. tcp/10.0.0.1:7447 (repeatable; default $RDCR_CONNECT)")
+    fleet.add_argument("--site", default=os.environ.get("RDCR_SITE"),
+                       help="site name, the key prefix rdcr/<site>/... (default $RDCR_SITE)")
+    fleet.add_argument("--keys", default=os.environ.get("RDCR_KEYS", DEFAULT_KEYS),
+                       help=f"the site's command key file (default $RDCR_KEYS or {DEFAULT_KEYS})")
     fleet.add_argument("--clock-offset", type=float, default=0.0, help="HIL: offset of this truck's clock, s")
     fleet.add_argument("--clock-drift-ppm", type=float, default=0.0, help="HIL: drift of this truck's clock")
     args = parser.parse_args(argv)
@@ -137,6 +160,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    notifier = ServiceNotifier()
     code = 0
     link = None
     try:
@@ -148,8 +172,11 @@ def main(argv: list[str] | None = None) -> None:
             from firmware_host.fleet_link import join_fleet
 
             link = join_fleet(agent, args.connect, args.site, args.keys)
+        notifier.ready(status_line(agent))
+        notifier.start_watchdog(agent.healthy)
         while not stop.wait(args.report_period):
             print(status_json(agent), flush=True)
+            notifier.status(status_line(agent))
             if args.duration is not None and agent.clock.now() >= args.duration:
                 break
     except (DriveError, MotionRefused) as error:
@@ -161,9 +188,12 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         pass
     finally:
+        notifier.stopping("stopping: motion to rest on the path, brakes on, drives off")
         if link is not None:
+            link.stop_motion()
             link.close()
         agent.close()
+        notifier.close()
         if world is not None:
             world.stop()
     sys.exit(code)

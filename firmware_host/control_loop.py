@@ -76,6 +76,11 @@ class ControlLoop:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    @property
+    def last_cycle_s(self) -> float | None:
+        """Agent-clock time of the last completed cycle (None before the first)."""
+        return self._last_s
+
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:

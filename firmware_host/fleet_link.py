@@ -77,6 +77,21 @@ class TruckFleetLink:
         self._publish_presence()
         self._thread.start()
 
+    def stop_motion(self, timeout_s: float = 10.0) -> bool:
+        """End every move's authority now and wait until each winch rests on its path (True if it did)."""
+        now_s = self.clock.now()
+        with self._lock:
+            playbacks = list(self.playbacks.values())
+        for playback in playbacks:
+            playback.stop(now_s)
+        deadline_s = now_s + timeout_s
+        while self.clock.now() < deadline_s:
+            if all(playback.finished(self.clock.now()) for playback in playbacks):
+                return True
+            self._stopping.wait(0.02)
+        log.error("truck %s: winches not at rest %.1f s after the stop", self.truck, timeout_s)
+        return False
+
     def close(self) -> None:
         """Stop reporting and undeclare everything (the agent itself is closed by its owner)."""
         self._stopping.set()
