@@ -123,7 +123,7 @@ class WinchExecutor:
 
     def _unhome(self, reason: str) -> None:
         self.homed, self.unhomed_reason = False, reason
-        self.store.clear(self.winch.name)
+        self.store.invalidate(self.winch.name, reason)
         log.warning("winch %s: unhomed: %s", self.winch.name, reason)
 
     # --- API ----------------------------------------------------------------------------------
@@ -329,6 +329,8 @@ class WinchExecutor:
         self._cond.notify_all()
 
     def _trip(self, trip: Trip, t_s: float) -> None:
+        if trip.guard == "encoder_jump" and self.homed:  # even on top of another fault
+            self._unhome(trip.reason)
         if self.fault is not None:
             log.debug("winch %s: further trip while faulted: %s", self.winch.name, trip.reason)
             return
@@ -337,8 +339,6 @@ class WinchExecutor:
             reaction = "brake_disable"  # the drive has no torque left: only the brake holds the load
         self.fault = Fault(trip.guard, trip.reason, reaction, t_s)
         log.warning("winch %s: FAULT %s -> %s: %s", self.winch.name, trip.guard, reaction, trip.reason)
-        if trip.guard == "encoder_jump":
-            self._unhome(trip.reason)
         if self.mode is Mode.OFF or self.mode is Mode.RESETTING:
             self._set_mode(Mode.OFF)
         elif reaction == "hold" and self.mode is Mode.RUNNING:
@@ -354,15 +354,13 @@ class WinchExecutor:
         with self._cond:
             fb = self.link.feedback()
             for emcy in self.link.take_emergencies():
-                if emcy.code & 0xFF00:
-                    if emcy.code == od.EMCY_ENCODER and self.homed:
-                        self._unhome(f"drive reported encoder loss (EMCY 0x{emcy.code:04X})")
+                if emcy.code & 0xFF00:  # an encoder-loss EMCY maps to encoder_jump, which unhomes
                     self._trip(Trip(_EMCY_GUARDS.get(emcy.code, "emcy"),
                                     f"winch {self.winch.name}: drive sent EMCY 0x{emcy.code:04X} "
                                     f"(error register 0x{emcy.register:02X})"), t_s)
             if self.mode is Mode.HOMING:
-                self.guards.reset_position()
-            if self.fault is None:
+                self.guards.reset_position(fb.position_counts)
+            if self.fault is None and self.mode is not Mode.RESETTING:
                 commanded = self._commanded if self.mode is Mode.RUNNING else None
                 moving = commanded is not None and abs(commanded.rate_mps) > 1e-3
                 trip = self.guards.check_feedback(fb, self.link.tension_n(fb), t_s, self.link.heartbeat_s,
@@ -408,7 +406,7 @@ class WinchExecutor:
             if finished is True:
                 self._brake_engaged = False
                 self._commanded = Setpoint(self.model.length_m(self._hold_counts), 0.0)
-                self.guards.reset_motion()
+                self.guards.reset_motion(self._commanded, t_s)
                 self._source = self._stop_ramp(t_s)
                 self._set_mode(Mode.RUNNING)
             elif finished is False:
@@ -496,9 +494,9 @@ class WinchExecutor:
 
     def _end_homing(self, t_s: float, success: bool) -> None:
         fb = self.link.feedback()
-        self.guards.reset_position()
-        self.guards.reset_motion()
+        self.guards.reset_position(fb.position_counts)
         self._commanded = Setpoint(self.link.length_m(fb), 0.0)
+        self.guards.reset_motion(self._commanded, t_s)
         self._source = self._stop_ramp(t_s)
         if success:
             self.homed, self.unhomed_reason, self._unhomed_anchor_m = True, None, None

@@ -42,13 +42,13 @@ class WinchGuards:
         self._previous_sequence = 0
         self._cycles_without_tpdo = 0
 
-    def reset_motion(self) -> None:
-        """Forget the previous setpoint (a new source starts from rest or its own state)."""
-        self._previous = self._previous_t_s = None
+    def reset_motion(self, sp: Setpoint, t_s: float) -> None:
+        """Restart the setpoint history at ``sp`` (the winch holds there from ``t_s``)."""
+        self._previous, self._previous_t_s = sp, t_s
 
-    def reset_position(self) -> None:
-        """Forget the previous position (after homing moved the encoder reference)."""
-        self._previous_position = None
+    def reset_position(self, counts: int) -> None:
+        """Restart the position history at ``counts`` (homing moves the encoder reference)."""
+        self._previous_position = counts
 
     def check_setpoint(self, sp: Setpoint, t_s: float, homed: bool) -> Trip | None:
         """Limits on a setpoint about to be sent at time ``t_s`` (rates use the real time between samples)."""

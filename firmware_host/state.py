@@ -25,6 +25,7 @@ class HomingRecord:
     length_m: float
     method: str
     homed_at_s: float  # wall-clock time.time()
+    invalidated: str | None = None  # why the agent stopped trusting it (kept to tell after a restart)
 
 
 class HomingStore:
@@ -62,9 +63,11 @@ class HomingStore:
         except (OSError, ValueError, TypeError, KeyError):
             return None
 
-    def clear(self, winch: str) -> None:
-        """Forget a winch's homing."""
-        self.path(winch).unlink(missing_ok=True)
+    def invalidate(self, winch: str, reason: str) -> None:
+        """Mark a winch's homing as no longer valid, keeping the reason for later restarts."""
+        record = self.load(winch)
+        if record is not None:
+            self.save(dataclasses.replace(record, invalidated=reason))
 
 
 def check_homing(record: HomingRecord | None, identity: tuple[int, int, int, int],
@@ -72,6 +75,8 @@ def check_homing(record: HomingRecord | None, identity: tuple[int, int, int, int
     """None when the record still holds for this drive, else the reason the winch is unhomed."""
     if record is None:
         return "never homed"
+    if record.invalidated:
+        return f"homing invalidated: {record.invalidated}"
     if record.identity != identity:
         return f"different drive: homed with identity {record.identity}, now {identity}"
     if drive_token == 0:

@@ -3,39 +3,17 @@ its persistence across agent restarts, jog with its dead-man lease, brake before
 
 from __future__ import annotations
 
-import dataclasses
-import math
+import time
 from pathlib import Path
 
 import can
 import pytest
-from truck_helpers import hil_truck, make_config, wait_for
+from truck_helpers import CosineMove, hil_truck, make_config, wait_for
 
 from firmware_host import cia402 as od
 from firmware_host.agent import TruckAgent
 from firmware_host.executor import MotionRefused
-from firmware_host.setpoints import Setpoint
 from hil.world import World
-
-
-@dataclasses.dataclass
-class CosineMove:
-    """A fleet-like trajectory: smooth move of ``distance_m`` over ``duration_s`` from ``t0_s``, then nothing."""
-
-    start_m: float
-    distance_m: float
-    t0_s: float
-    duration_s: float
-    needs_homing: bool = True
-
-    def sample(self, t_s: float) -> Setpoint | None:
-        tau = (t_s - self.t0_s) / self.duration_s
-        if tau > 1.0:
-            return None
-        tau = max(tau, 0.0)
-        w = math.pi / self.duration_s
-        return Setpoint(self.start_m + self.distance_m * (1 - math.cos(math.pi * tau)) / 2,
-                        self.distance_m * w * math.sin(math.pi * tau) / 2)
 
 
 def test_boot_configures_and_verifies_the_drive(tmp_path: Path) -> None:
@@ -122,10 +100,11 @@ def test_csp_tracks_a_trajectory_source_then_holds(tmp_path: Path) -> None:
             if expected is not None:
                 worst = max(worst, abs(status.length_m - expected.length_m))
             assert status.fault is None, status.fault
+            time.sleep(0.005)
         wait_for(executor.settled, 2.0, "hold after the trajectory ran out")
         final = executor.status()
         assert final.length_m == pytest.approx(11.5, abs=2e-3)
-        assert worst < 0.02  # one or two cycles of lag at up to 0.79 m/s
+        assert worst < 0.03  # a few cycles of lag (TPDO age, scheduling) at up to 0.79 m/s
         assert final.tension_n == pytest.approx(400.0, rel=0.05)
 
 

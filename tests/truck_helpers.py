@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import itertools
 import json
+import math
 import os
 import subprocess
 import sys
@@ -18,6 +20,7 @@ from typing import Any
 
 from firmware_host.agent import TruckAgent
 from firmware_host.config import TruckConfig, parse_truck_config
+from firmware_host.setpoints import Setpoint
 from hil.world import World
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -43,6 +46,27 @@ def make_config(tmp_path: Path, data: dict[str, Any] | None = None,
     if mutate is not None:
         mutate(data)
     return parse_truck_config(data, tmp_path / "truck.toml")
+
+
+@dataclasses.dataclass
+class CosineMove:
+    """A fleet-like trajectory source: a smooth move of ``distance_m`` over ``duration_s`` from ``t0_s``,
+    then nothing (the executor must hold)."""
+
+    start_m: float
+    distance_m: float
+    t0_s: float
+    duration_s: float
+    needs_homing: bool = True
+
+    def sample(self, t_s: float) -> Setpoint | None:
+        tau = (t_s - self.t0_s) / self.duration_s
+        if tau > 1.0:
+            return None
+        tau = max(tau, 0.0)
+        w = math.pi / self.duration_s
+        return Setpoint(self.start_m + self.distance_m * (1 - math.cos(math.pi * tau)) / 2,
+                        self.distance_m * w * math.sin(math.pi * tau) / 2)
 
 
 def wait_for(predicate: Callable[[], Any], timeout_s: float = 5.0, what: str = "condition") -> Any:
