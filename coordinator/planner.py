@@ -7,7 +7,7 @@ segments are merged; at any other corner the end-effector stops (a cable robot t
 would need blending we do not do). Before anything is sent, every point of the path, every 5 cm and at
 every sample, is checked: below the pulleys, cable tensions within the window narrowed by a margin,
 free lengths within each winch's limits; and every cable's rate and acceleration (including the stop
-ramp's share, ``firmware_host.timescale``) within the winch's limits, the planner slowing the move down
+ramp's share, ``firmware_host.timescale`` via the protocol) within the winch's limits, the planner slowing the move down
 where the winches need it. A failed check is a ``PathRefusal`` naming the first offending point along
 the path (metres from the start), the pair and why.
 
@@ -29,8 +29,7 @@ from coordinator.errors import InputError, Refusal
 from coordinator.kinematics import cable_rates, inverse_kinematics
 from coordinator.robot import Robot
 from coordinator.statics import cable_tensions
-from firmware_host.protocol import TrajectoryChunk, WinchLimits
-from firmware_host.timescale import RAMP_PEAK_SLOWDOWN, ramp_duration_s, ramp_extent_s
+from firmware_host.protocol import RAMP_PEAK_SLOWDOWN, TrajectoryChunk, WinchLimits, ramp_duration_s, ramp_extent_s
 
 _COLLINEAR_TOLERANCE = 1e-9  # |cross| of unit directions below which two segments are one line
 _MIN_SEGMENT_M = 1e-6

@@ -11,6 +11,10 @@ Times in a command to a truck (``Header.time_s``, ``TrajectoryChunk.t0_s``, ``Au
 ``Jog.until_s``) are in *that truck's clock*: the coordinator converts with its clock-offset estimate.
 Every other message carries its sender's own clock. Units are SI and in the field names.
 
+The stop ramp that a truck applies when its authority lapses (``Authority.ramp_s``) is part of the
+contract: its functions from ``firmware_host.timescale`` are re-exported here for the coordinator.
+The clock service (``declare_clock_responder``) answers the coordinator's clock-sync queries.
+
 This module imports nothing of the coordinator: both sides import it.
 """
 
@@ -32,6 +36,11 @@ from typing import Annotated, Any, ClassVar, Literal
 import msgspec
 
 from firmware_host.keys import Keyring
+from firmware_host.timescale import RAMP_PEAK_SLOWDOWN as RAMP_PEAK_SLOWDOWN
+from firmware_host.timescale import latest_authority_s as latest_authority_s
+from firmware_host.timescale import path_time as path_time
+from firmware_host.timescale import ramp_duration_s as ramp_duration_s
+from firmware_host.timescale import ramp_extent_s as ramp_extent_s
 
 PROTOCOL_VERSION = 1
 MAC_DOMAIN = b"RDCR-MAC-1\x00"
@@ -686,3 +695,31 @@ class CommandVerifier:
 def to_builtins(message: msgspec.Struct) -> dict[str, Any]:
     """A message as plain JSON-able data (for logs and ``--json`` output), ``type`` tag included."""
     return msgspec.to_builtins(message)
+
+
+# ------------------------------------------------------------------------------------ clock service
+
+
+def clock_reply(payload: Any, key_expr: str, outbox: Outbox, t2_s: float, clock: Callable[[], float]) -> bytes:
+    """The ClockReply to a ClockRequest payload received at ``t2_s``; t3 is read from ``clock`` last.
+
+    ProtocolError if the request is invalid.
+    """
+    request = unpack(payload, key_expr, ClockRequest).body
+    body_t3 = clock()
+    return outbox.pack(key_expr, ClockReply(t1_s=request.t1_s, t2_s=t2_s, t3_s=body_t3), time_s=body_t3)
+
+
+def declare_clock_responder(session: Any, key_expr: str, clock: Callable[[], float], outbox: Outbox) -> Any:
+    """Declare the truck's clock queryable on a Zenoh ``session``; returns the queryable (undeclare to stop).
+
+    Invalid queries get an error reply naming the problem; the callback never raises.
+    """
+    def answer(query: Any) -> None:
+        t2_s = clock()
+        try:
+            query.reply(key_expr, clock_reply(query.payload, key_expr, outbox, t2_s, clock))
+        except ProtocolError as error:
+            query.reply_err(str(error))
+
+    return session.declare_queryable(key_expr, answer)
