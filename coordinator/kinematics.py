@@ -18,6 +18,9 @@ from coordinator.robot import Robot
 # Inconsistency tolerated between measured lengths and the model before FK refuses.
 DEFAULT_FK_TOLERANCE_M = 5e-3
 _GAUSS_NEWTON_ITERATIONS = 8
+# Levenberg damping of the Gauss-Newton normal matrix (its trace is the pair count): keeps the step
+# defined when the start lies in the pulleys' plane (no vertical information), negligible otherwise.
+_GAUSS_NEWTON_DAMPING = 1e-12
 
 
 class ForwardKinematicsError(Refusal):
@@ -106,7 +109,7 @@ def _gauss_newton(centres_m: np.ndarray, lengths_m: np.ndarray, start_m: np.ndar
         distances = np.linalg.norm(offsets, axis=2)
         residuals = distances - lengths_m
         jac = offsets / distances[:, :, None]
-        normal = np.einsum("nki,nkj->nij", jac, jac)
+        normal = np.einsum("nki,nkj->nij", jac, jac) + _GAUSS_NEWTON_DAMPING * np.eye(3)
         gradient = np.einsum("nki,nk->ni", jac, residuals)
         points = points - np.linalg.solve(normal, gradient[:, :, None])[:, :, 0]
     return points

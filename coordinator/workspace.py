@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -139,6 +139,11 @@ def length_margins_m(robot: Robot, lengths_m: np.ndarray) -> np.ndarray:
     low = np.array([-np.inf if p.min_length_m is None else p.min_length_m for p in robot.pairs])
     high = np.array([np.inf if p.max_length_m is None else p.max_length_m for p in robot.pairs])
     return np.minimum(lengths - low, high - lengths)
+
+
+def pairs_not_above(robot: Robot, z_m: float) -> list[str]:
+    """Keys of the pairs whose virtual pulley is at or below height ``z_m``: the platform cannot hang there."""
+    return [key for key, pulley in zip(robot.keys, robot.virtual_pulleys_m, strict=True) if pulley[2] <= z_m]
 
 
 def _check_points(points_m: np.ndarray) -> np.ndarray:
@@ -455,37 +460,56 @@ def plot_slice(
     rule: RuleOfThumb | None = None,
     color: str = "tab:blue",
     label: str | None = None,
+    draw_robot: bool = True,
 ) -> None:
     """Draw the layout, the slice's workspace filled and (if given) the rule-of-thumb triangle.
 
-    Reusable: callers can draw their own shapes (e.g. a site polygon) on the same axes afterwards.
+    Reusable: call again with ``draw_robot=False`` to overlay another slice, and draw your own shapes
+    (e.g. a site polygon) on the same axes afterwards.
     """
-    plot_robot(ax, robot)
+    if draw_robot:
+        plot_robot(ax, robot)
     for index, polygon in enumerate(ws_slice.polygons):
         ax.add_patch(PathPatch(polygon.path(), facecolor=color, edgecolor=color, alpha=0.45,
                                label=(label or "workspace") if index == 0 else None))
     if rule is not None:
         ring = np.vstack([rule.polygon.exterior_m, rule.polygon.exterior_m[:1]])
         ax.plot(ring[:, 0], ring[:, 1], "--", color="tab:orange", linewidth=1.5, label="rule of thumb")
-    ax.set_title(f"z = {ws_slice.z_m:g} m: {ws_slice.area_m2:.1f} m²", fontsize=10)
+    ax.set_title(f"z = {ws_slice.z_m:g} m", fontsize=10)
     ax.autoscale_view()
 
 
+_LAYER_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:brown")
+
+
 def save_slices_png(
-    robot: Robot, slices: Sequence[WorkspaceSlice], path: str | Path, *, title: str = "", with_rule: bool = True
+    robot: Robot,
+    layers: Mapping[str, Sequence[WorkspaceSlice]],
+    path: str | Path,
+    *,
+    title: str = "",
+    with_rule: bool = True,
 ) -> Path:
-    """A PNG with one top view per slice (Agg backend, no display needed)."""
+    """A PNG with one top view per height; each layer (label -> slices at the same heights) in its colour,
+    the first drawn first (Agg canvas, no display needed)."""
     from matplotlib.figure import Figure
 
     path = Path(path)
-    columns = min(3, max(1, len(slices)))
-    rows = math.ceil(len(slices) / columns)
-    figure = Figure(figsize=(5.0 * columns, 5.0 * rows), layout="constrained")
+    heights = [ws_slice.z_m for ws_slice in next(iter(layers.values()))]
+    columns = min(3, max(1, len(heights)))
+    rows = math.ceil(len(heights) / columns)
+    figure = Figure(figsize=(5.0 * columns, 5.0 * rows + 0.6), layout="constrained")
     rule = rule_of_thumb(robot) if with_rule else None
     axes = figure.subplots(rows, columns, squeeze=False).ravel()
-    for ax, ws_slice in zip(axes, slices, strict=False):
-        plot_slice(ax, robot, ws_slice, rule=rule)
-    for ax in axes[len(slices) :]:
+    for index, ax in enumerate(axes[: len(heights)]):
+        plot_robot(ax, robot)
+        areas = []
+        for layer, (label, slices) in enumerate(layers.items()):
+            plot_slice(ax, robot, slices[index], color=_LAYER_COLORS[layer % len(_LAYER_COLORS)], label=label,
+                       draw_robot=False, rule=rule if layer == len(layers) - 1 else None)
+            areas.append(f"{slices[index].area_m2:.0f}")
+        ax.set_title(f"z = {heights[index]:g} m: {' / '.join(areas)} m²", fontsize=10)
+    for ax in axes[len(heights) :]:
         ax.set_axis_off()
     handles, labels = axes[0].get_legend_handles_labels()
     figure.legend(handles, labels, loc="outside lower center", ncols=len(labels), fontsize=8)

@@ -21,7 +21,11 @@ from typing import Any
 from coordinator.errors import InputError, RdcrError
 
 # Command-group modules, imported lazily so that `rdcr ik` never loads Zenoh or CAN.
-COMMAND_MODULES: tuple[str, ...] = ("coordinator.cli.geometry", "coordinator.cli.calibrate")
+COMMAND_MODULES: tuple[str, ...] = (
+    "coordinator.cli.geometry",
+    "coordinator.cli.calibrate",
+    "coordinator.cli.workspace",
+)
 
 
 @dataclass
