@@ -103,13 +103,11 @@ class TrajectoryPlayback:
             tau, tau_rate = self._path_time(t_s)
             end_s = self._trajectory.end_s
             if self._trajectory.final and end_s is not None and tau >= end_s:
-                length_m, _ = self._trajectory.sample(end_s)  # type: ignore[misc]
-                return Setpoint(length_m, 0.0)
+                return Setpoint(self._trajectory.sample(end_s).length_m, 0.0)  # type: ignore[union-attr]
             point = self._trajectory.sample(tau)
             if point is None:
                 return None
-            length_m, rate_mps = point
-            return Setpoint(length_m, rate_mps * tau_rate)
+            return Setpoint(point.length_m, point.rate_mps * tau_rate)
 
     def finished(self, t_s: float) -> bool:
         """True once the winch is at rest at the end of the move or of its stop ramp."""

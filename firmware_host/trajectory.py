@@ -20,11 +20,9 @@ from __future__ import annotations
 
 import bisect
 import math
-import threading
 from collections.abc import Sequence
 
 from firmware_host.setpoints import Setpoint
-from firmware_host.timescale import path_time
 
 DEFAULT_MAX_GAP_STEPS = 2.0
 
@@ -102,43 +100,3 @@ class HermiteTrajectory:
         length = (2 * x3 - 3 * x2 + 1) * l0 + (x3 - 2 * x2 + x) * m0 + (-2 * x3 + 3 * x2) * l1 + (x3 - x2) * m1
         slope = (6 * x2 - 6 * x) * l0 + (3 * x2 - 4 * x + 1) * m0 + (-6 * x2 + 6 * x) * l1 + (3 * x2 - 2 * x) * m1
         return Setpoint(length, slope / h)
-
-
-class TrajectorySource:
-    """A received trajectory played within its movement authority (a ``setpoints.SetpointSource``).
-
-    Path time follows the truck clock up to the authority time, then slows to rest over the ramp
-    (``timescale.path_time``): every truck of the move does the same, so the end-effector stops on its
-    path. None before any authority, and wherever the samples needed are missing (the cycle holds).
-    """
-
-    needs_homing = True
-
-    def __init__(self, trajectory: HermiteTrajectory) -> None:
-        self.trajectory = trajectory
-        self._authority: tuple[float, float] | None = None
-        self._lock = threading.Lock()
-
-    @property
-    def authority(self) -> tuple[float, float] | None:
-        """(until_s, ramp_s) of the current authority, or None."""
-        return self._authority
-
-    def grant(self, until_s: float, ramp_s: float) -> None:
-        """Set the authority time (truck clock) and ramp duration; a Stop grants until now."""
-        if not (math.isfinite(until_s) and math.isfinite(ramp_s) and ramp_s > 0):
-            raise TrajectoryError(f"authority until_s={until_s} ramp_s={ramp_s}: need finite values, ramp > 0")
-        with self._lock:
-            self._authority = (until_s, ramp_s)
-
-    def sample(self, t_s: float) -> Setpoint | None:
-        """The ramped setpoint at truck time ``t_s``, or None."""
-        with self._lock:
-            authority = self._authority
-        if authority is None:
-            return None
-        tau, tau_rate = path_time(t_s, *authority)
-        point = self.trajectory.sample(float(tau))
-        if point is None:
-            return None
-        return Setpoint(point.length_m, point.rate_mps * float(tau_rate))

@@ -12,6 +12,7 @@ from coordinator.errors import InputError, Refusal
 from coordinator.kinematics import forward_kinematics
 from coordinator.planner import CablePlan, MotionLimits, PathRefusal, PlannerConfig, plan_chunks, plan_move, plan_path
 from firmware_host import protocol
+from firmware_host.playback import TrajectoryPlayback
 from firmware_host.setpoints import Setpoint
 from firmware_host.timescale import (
     latest_authority_s,
@@ -20,7 +21,7 @@ from firmware_host.timescale import (
     ramp_duration_s,
     ramp_extent_s,
 )
-from firmware_host.trajectory import HermiteTrajectory, TrajectoryError, TrajectorySource
+from firmware_host.trajectory import HermiteTrajectory, TrajectoryError
 
 START = np.array([0.0, 0.0, 2.0])
 LIMITS = MotionLimits(speed_mps=0.5, accel_mps2=0.4, jerk_mps3=1.5)
@@ -272,13 +273,18 @@ def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot):
     limits = winch_limits(paper_robot, max_accel_mps2=0.8)
     plan = plan_move(paper_robot, START, target, config, truck_limits=limits)
     assert latest_authority_s(plan.time_s[-1], plan.ramp_s) >= plan.duration_s  # streamed far enough
-    trajectories = [chunked_trajectory(plan, key, 0.0, float, 50) for key in plan.keys]
     authority = plan.duration_s / 2  # authority lapses while cruising
     wall = np.arange(authority - 0.5, authority + plan.ramp_s + 0.5, 0.005)
-    sources = [TrajectorySource(trajectory) for trajectory in trajectories]
-    assert sources[0].sample(1.0) is None  # no authority yet
+    sources = []
+    for key in plan.keys:
+        source = TrajectoryPlayback("m1", key.split("/")[1], plan.robot_hash)
+        for chunk in plan_chunks(plan, key, "m1", 0.0):
+            source.add_chunk(chunk.t0_s, chunk.step_s, chunk.lengths_m, chunk.rates_mps, chunk.final)
+        sources.append(source)
+    held = sources[0].sample(1.0)  # no authority yet: holds the first sample
+    assert held.length_m == pytest.approx(plan.lengths_m[0, 0]) and held.rate_mps == 0.0
     for source in sources:
-        source.grant(authority, plan.ramp_s)
+        source.grant(authority, plan.ramp_s, now_s=0.0)
     samples = np.array([[(s.length_m, s.rate_mps) for s in (source.sample(float(t)) for source in sources)]
                         for t in wall])
     lengths, rates = samples[:, :, 0], samples[:, :, 1]
