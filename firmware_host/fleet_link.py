@@ -71,7 +71,8 @@ class TruckFleetLink:
         """Declare the token, publishers, clock queryable and command subscriber; start reporting."""
         for leaf in ("telemetry", "presence", "fault"):
             self._publishers[leaf] = self.session.declare_publisher(self._keys[leaf])
-        self._declared.append(self.session.declare_queryable(self._keys["clock"], self._on_clock_query))
+        self._declared.append(p.declare_clock_responder(self.session, self._keys["clock"], self.clock.now,
+                                                        self.outbox))
         self._declared.append(self.session.declare_subscriber(self._keys["command"], self._on_command))
         self._declared.append(self.session.liveliness().declare_token(self._keys["presence"]))
         self._publish_presence()
@@ -159,17 +160,6 @@ class TruckFleetLink:
         """Publish a fault the link itself detected (a refused move, a late authority, ...)."""
         log.error("truck %s winch %s: %s: %s", self.truck, winch or "-", code, message)
         self._put("fault", p.Fault(self.truck, winch, code, message, True))
-
-    # --- clock ---------------------------------------------------------------------------------
-    def _on_clock_query(self, query: zenoh.Query) -> None:
-        received_s = self.clock.now()
-        try:
-            message = p.unpack(query.payload, str(query.key_expr), p.ClockRequest)
-        except p.ProtocolError as error:
-            log.warning("truck %s: bad clock request: %s", self.truck, error)
-            return
-        reply = p.ClockReply(message.body.t1_s, received_s, self.clock.now())
-        query.reply(self._keys["clock"], self.outbox.pack(self._keys["clock"], reply))
 
     # --- commands ------------------------------------------------------------------------------
     def _on_command(self, sample: zenoh.Sample) -> None:
