@@ -287,16 +287,16 @@ def _sample_segments(
         trajectory = _one_dof(length, start_speed_mps if index == 0 else 0.0, limits)
         steps = math.ceil(trajectory.duration / step_s - 1e-9)
         first = 0 if index == 0 else 1  # the previous segment's last sample is this one's first
-        for k in range(first, steps + 1):
-            t = min(k * step_s, trajectory.duration)
-            (s,), (v,), (a,) = trajectory.at_time(t)
-            positions.append(start + s * direction)
-            velocities.append(v * direction)
-            accelerations.append(a * direction)
-            travelled.append(offset_m + s)
+        states = np.array([[value[0] for value in trajectory.at_time(min(k * step_s, trajectory.duration))]
+                           for k in range(first, steps + 1)])  # (samples, 3): s, ds/dt, d2s/dt2
+        positions.append(start + states[:, :1] * direction)
+        velocities.append(states[:, 1:2] * direction)
+        accelerations.append(states[:, 2:3] * direction)
+        travelled.append(offset_m + states[:, 0])
         offset_m += length
         elapsed_s += steps * step_s
-    return np.array(positions), np.array(velocities), np.array(accelerations), np.array(travelled), elapsed_s
+    return (np.concatenate(positions), np.concatenate(velocities), np.concatenate(accelerations),
+            np.concatenate(travelled), elapsed_s)
 
 
 def _cable_accelerations(robot: Robot, positions: np.ndarray, velocities: np.ndarray, accelerations: np.ndarray,
