@@ -40,13 +40,12 @@ DEFAULT_KEYS = "/etc/rdcr/site-keys.toml"
 
 
 class TruckAgent:
-    """The drive stack of one truck."""
+    """The drive stack of one truck. A bus passed in is owned by the agent from then on (closed with it)."""
 
     def __init__(self, config: TruckConfig, bus: can.BusABC | None = None, clock: Clock | None = None,
                  blackbox: bool = True) -> None:
         self.config = config
         self.clock = clock or Clock()
-        self._own_bus = bus is None
         self.bus = open_bus(config.bus) if bus is None else bus
         self.blackbox = None
         if blackbox and config.blackbox_dir is not None:
@@ -104,9 +103,7 @@ class TruckAgent:
         finally:
             self.loop.stop()
             self.sdo_worker.shutdown(wait=True, cancel_futures=True)
-            self.network.disconnect()  # stops the notifier, which stops its listeners (black box too)
-            if self._own_bus:
-                self.bus.shutdown()
+            self.network.disconnect()  # stops the notifier and its listeners (black box too), shuts the bus
 
 
 def status_json(agent: TruckAgent) -> str:

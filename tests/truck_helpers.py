@@ -135,3 +135,16 @@ class WorldProcess:
         except subprocess.TimeoutExpired:
             self.process.kill()
             self.process.wait(timeout=5)
+
+
+def write_truck_file(tmp_path: Path, interface: str, channel: str, name: str = "truck.toml") -> Path:
+    """The example truck file rewritten for ``interface``/``channel``, state and black box in ``tmp_path``."""
+    text = EXAMPLE.read_text()
+    text = text.replace('interface = "virtual"', f'interface = "{interface}"')
+    text = text.replace('channel = "rdcr-t1"', f'channel = "{channel}"')
+    text = text.replace('eds = "../hil/rdcr_drive.eds"', f'eds = "{EDS}"')
+    text = text.replace('state_dir = "state"', f'state_dir = "{tmp_path / "state"}"')
+    text = text.replace('blackbox_dir = "blackbox"', f'blackbox_dir = "{tmp_path / "blackbox"}"')
+    path = tmp_path / name
+    path.write_text(text)
+    return path

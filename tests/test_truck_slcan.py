@@ -1,0 +1,85 @@
+"""Across processes, as on a truck: the HIL world process hosts the drive behind an slcan pseudo-terminal
+that the agent opens like a USB-CAN adapter; agents come and go while the drive stays powered."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from truck_helpers import ROOT, WorldProcess, wait_for, write_truck_file
+
+from firmware_host.agent import TruckAgent
+from firmware_host.config import load_truck_config
+
+
+@pytest.fixture
+def world(tmp_path: Path):
+    world = WorldProcess([write_truck_file(tmp_path, "slcan", "/dev/null", "world.toml")])
+    try:
+        yield world
+    finally:
+        world.close()
+
+
+def _agent_file(tmp_path: Path, world: WorldProcess) -> Path:
+    return write_truck_file(tmp_path, "slcan", world.buses["t1"]["channel"], "agent.toml")
+
+
+def _drive(world: WorldProcess) -> dict:
+    return world.command(truck="t1", winch="w1", query="drive")["drive"]
+
+
+@pytest.mark.timeout(60)
+def test_homing_survives_an_agent_restart_over_slcan(tmp_path: Path, world: WorldProcess) -> None:
+    config = load_truck_config(_agent_file(tmp_path, world))
+    agent = TruckAgent(config)
+    try:
+        agent.start()
+        executor = agent.executor("w1")
+        executor.enable()
+        assert _drive(world)["state"] == "OPERATION ENABLED"
+        executor.home()
+        executor.jog_by(0.2)
+        wait_for(executor.settled, 5.0, "jog over slcan")
+    finally:
+        agent.close()
+    drive = _drive(world)
+    assert drive["state"] == "SWITCH ON DISABLED" and drive["brake_engaged"] and drive["token"] != 0
+    agent = TruckAgent(config)
+    try:
+        agent.start()
+        status = agent.executor("w1").status()
+        assert status.homed, status.unhomed_reason
+        wait_for(lambda: abs(agent.executor("w1").status().length_m - 10.2) < 1e-3, 2.0, "length kept")
+    finally:
+        agent.close()
+    world.command(truck="t1", winch="w1", fault="power_cycle")
+    agent = TruckAgent(config)
+    try:
+        agent.start()
+        assert "rebooted" in agent.executor("w1").status().unhomed_reason
+    finally:
+        agent.close()
+
+
+@pytest.mark.timeout(60)
+def test_killed_agent_process_leaves_a_braked_drive(tmp_path: Path, world: WorldProcess) -> None:
+    path = _agent_file(tmp_path, world)
+    agent = subprocess.Popen([sys.executable, "-c", "from firmware_host.agent import main; main()",
+                              "--config", str(path)], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.DEVNULL, text=True)
+    try:
+        line = agent.stdout.readline()  # first status line: enabled and holding
+        assert '"mode": "running"' in line, line
+        assert _drive(world)["state"] == "OPERATION ENABLED"
+        agent.send_signal(signal.SIGKILL)
+        agent.wait(timeout=5)
+        drive = wait_for(lambda: (d := _drive(world))["state"] == "FAULT" and d, 3.0, "drive fault after silence")
+        assert drive["brake_engaged"] and drive["fault_code"] == 0x8130
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait(timeout=5)
