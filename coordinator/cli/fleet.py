@@ -1,0 +1,409 @@
+"""Operator fleet commands: requests to the running coordinator over Zenoh.
+
+    rdcr status [--once]                       live table of trucks, clocks, winches, move, estimate
+    rdcr move X Y Z [--speed V] [--accel A] [--wait]
+    rdcr scan AREA... --height H --spacing S [--robot ROBOT.toml] [--speed V] [--wait]
+    rdcr stop [--reason TEXT]
+    rdcr estop [--reason TEXT]
+    rdcr reset [TRUCK[/WINCH]]
+    rdcr home TRUCK/WINCH LENGTH
+    rdcr jog TRUCK/WINCH RATE --for S
+
+Connection (every command): ``--connect ENDPOINT`` (env RDCR_CONNECT, default tcp/127.0.0.1:7447) and
+``--site SITE.toml`` or ``--site-name NAME`` (env RDCR_SITE: a site file or a site name). Each command
+waits for the coordinator's liveliness token (``--timeout``), then sends one ``OperatorRequest`` with
+``session.get`` and prints the ``OperatorReply``. Exit codes: 0 accepted, 2 bad arguments or input
+(also a request the coordinator found invalid), 3 refused by the coordinator (or a waited-for move that
+stopped or failed), 4 no coordinator answered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import getpass
+import os
+import re
+import socket
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from coordinator.cli.main import CommandResult, finite_float
+from coordinator.errors import InputError, RdcrError
+from firmware_host import protocol as p
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_TIMEOUT_S = 5.0
+_WAIT_POLL_S = 0.2
+_ACTIVE_MOVE_STATES = ("running", "stopping")
+
+
+class NoCoordinator(RdcrError):
+    """No coordinator answered at the endpoint within the timeout (exit 4)."""
+
+    exit_code = 4
+    code = "no_coordinator"
+
+
+class CoordinatorRefused(RdcrError):
+    """The coordinator answered with an error reply: exit 2 for invalid input, 3 otherwise."""
+
+    def __init__(self, reply: p.OperatorReply) -> None:
+        super().__init__(reply.message or reply.code)
+        self.code = reply.code
+        self.exit_code = 2 if reply.code == "invalid_input" else 3
+
+
+def requester_name() -> str:
+    """This operator's name in request headers (the audit log's requester): ``USER.HOST``."""
+    try:
+        user = getpass.getuser()
+    except (KeyError, OSError):
+        user = "unknown"
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{user}.{socket.gethostname()}")
+    return ("op-" + name if not name[0].isalnum() else name)[:64]
+
+
+class CoordinatorClient:
+    """One Zenoh session to the coordinator of ``site``: ``request(body) -> OperatorReply``."""
+
+    def __init__(self, connect: str, site: str, *, timeout_s: float = DEFAULT_TIMEOUT_S,
+                 sender: str | None = None) -> None:
+        from coordinator.zenoh_session import open_session  # Zenoh only for the commands that need it
+
+        self.connect = connect
+        self.site = p.check_name(site, "site")
+        self.timeout_s = timeout_s
+        self.outbox = p.Outbox(sender or requester_name())
+        self.session = open_session(connect=[connect])
+        self._available = False
+
+    def close(self) -> None:
+        """Close the session."""
+        self.session.close()
+
+    def __enter__(self) -> CoordinatorClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def wait_available(self) -> None:
+        """Wait for the coordinator's liveliness token; NoCoordinator after the timeout."""
+        if self._available:
+            return
+        deadline = time.monotonic() + self.timeout_s
+        key = p.coordinator_presence_key(self.site)
+        while time.monotonic() < deadline:
+            replies = self.session.liveliness().get(key, timeout=min(0.5, self.timeout_s))
+            if any(reply.ok is not None for reply in replies):
+                self._available = True
+                return
+            time.sleep(0.05)
+        raise NoCoordinator(f"no coordinator of site {self.site!r} answered at {self.connect} within "
+                            f"{self.timeout_s:g} s (is rdcr-coordinator running and listening there?)")
+
+    def request(self, body: msgspec.Struct) -> p.OperatorReply:
+        """Send one request and return the coordinator's reply (NoCoordinator if none comes)."""
+        self.wait_available()
+        key = p.coordinator_request_key(self.site)
+        for reply in self.session.get(key, payload=self.outbox.pack(key, body), timeout=self.timeout_s):
+            if reply.ok is None:
+                raise NoCoordinator(f"coordinator error reply: {reply.err.payload.to_string()}")
+            try:
+                return p.unpack(reply.ok.payload, key, p.OperatorReply).body
+            except p.ProtocolError as error:
+                raise NoCoordinator(f"unreadable reply from the coordinator: {error}") from None
+        raise NoCoordinator(f"the coordinator of site {self.site!r} at {self.connect} did not answer within "
+                            f"{self.timeout_s:g} s")
+
+
+# ------------------------------------------------------------------------------------ arguments
+
+
+def _connection_flags() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    group = common.add_argument_group("connection")
+    group.add_argument("--connect", default=os.environ.get("RDCR_CONNECT", DEFAULT_CONNECT),
+                       help="coordinator endpoint (env RDCR_CONNECT; default %(default)s)")
+    group.add_argument("--site", help="site file: its name selects the coordinator (env RDCR_SITE)")
+    group.add_argument("--site-name", help="site name instead of a site file")
+    group.add_argument("--timeout", type=finite_float, default=DEFAULT_TIMEOUT_S,
+                       help="seconds to wait for the coordinator (default %(default)s)")
+    return common
+
+
+def _site_name(args: argparse.Namespace) -> str:
+    """The site name from --site-name, --site, or RDCR_SITE (a file path or a name)."""
+    if args.site_name:
+        return args.site_name
+    source = args.site or os.environ.get("RDCR_SITE", "")
+    if not source:
+        raise InputError("which site? give --site SITE.toml or --site-name NAME (or set RDCR_SITE)")
+    if source.endswith(".toml") or Path(source).is_file():
+        from coordinator.site import load_site
+
+        return load_site(source).name
+    return source
+
+
+def _pair(text: str) -> tuple[str, str]:
+    truck, _, winch = text.partition("/")
+    if not truck or not winch:
+        raise argparse.ArgumentTypeError(f"expected TRUCK/WINCH, got {text!r}")
+    return truck, winch
+
+
+def _vertex(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    if not (np.isfinite(x) and np.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"not finite: {text!r}")
+    return x, y
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add status, move, scan, stop, estop, reset, home and jog."""
+    common = _connection_flags()
+    status = subparsers.add_parser("status", parents=[common], help="coordinator and fleet state")
+    status.add_argument("--once", action="store_true", help="one snapshot instead of a live table")
+    status.add_argument("--interval", type=finite_float, default=0.5, help="live refresh period, s")
+    status.set_defaults(handler=_status)
+    move = subparsers.add_parser("move", parents=[common], help="move the end-effector in a straight line")
+    move.add_argument("target", metavar="X Y Z", nargs=3, type=finite_float, help="target, metres (site frame)")
+    _motion_flags(move)
+    move.set_defaults(handler=_move)
+    scan = subparsers.add_parser("scan", parents=[common], help="lawnmower path over an area at one height")
+    scan.add_argument("area", metavar="AREA", nargs="+",
+                      help="polygon vertices X,Y (metres), or 'site' for the site file's search area")
+    scan.add_argument("--height", type=finite_float, required=True, help="z of the path, metres")
+    scan.add_argument("--spacing", type=finite_float, required=True, help="distance between passes, metres")
+    scan.add_argument("--robot", help="robot file: keep only the part of the area inside its workspace")
+    _motion_flags(scan)
+    scan.set_defaults(handler=_scan)
+    for name, help_text in (("stop", "controlled stop on the path"), ("estop", "emergency stop of every truck")):
+        command = subparsers.add_parser(name, parents=[common], help=help_text)
+        command.add_argument("--reason", default="", help="recorded in the audit log")
+        command.set_defaults(handler=_stop if name == "stop" else _estop)
+    reset = subparsers.add_parser("reset", parents=[common], help="clear an e-stop and faults")
+    reset.add_argument("target", nargs="?", default="", metavar="TRUCK[/WINCH]", help="default: every truck")
+    reset.set_defaults(handler=_reset)
+    home = subparsers.add_parser("home", parents=[common], help="declare a winch's current free length")
+    home.add_argument("pair", metavar="TRUCK/WINCH", type=_pair)
+    home.add_argument("length", metavar="LENGTH", type=finite_float, help="free length, metres")
+    home.set_defaults(handler=_home)
+    jog = subparsers.add_parser("jog", parents=[common], help="reel one winch for a while (dead-man lease)")
+    jog.add_argument("pair", metavar="TRUCK/WINCH", type=_pair)
+    jog.add_argument("rate", metavar="RATE", type=finite_float, help="m/s, positive pays out")
+    jog.add_argument("--for", dest="duration", type=finite_float, required=True, help="seconds (<= 10)")
+    jog.set_defaults(handler=_jog)
+
+
+def _motion_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--speed", type=finite_float, default=0.0, help="path speed limit, m/s")
+    parser.add_argument("--accel", type=finite_float, default=0.0, help="path acceleration limit, m/s^2")
+    parser.add_argument("--wait", action="store_true", help="wait until the move has ended")
+
+
+# ------------------------------------------------------------------------------------ handlers
+
+
+def _client(args: argparse.Namespace) -> CoordinatorClient:
+    return CoordinatorClient(args.connect, _site_name(args), timeout_s=args.timeout)
+
+
+def _body(build: Any, **fields: Any) -> msgspec.Struct:
+    """Build a request; a field the protocol refuses (range, NaN) is an InputError naming it."""
+    try:
+        return build(**fields)
+    except (ValueError, TypeError, msgspec.ValidationError) as error:
+        raise InputError(f"invalid request: {error}") from None
+
+
+def _checked(reply: p.OperatorReply) -> p.OperatorReply:
+    if not reply.ok:
+        raise CoordinatorRefused(reply)
+    return reply
+
+
+def _simple(args: argparse.Namespace, body: msgspec.Struct) -> CommandResult:
+    with _client(args) as client:
+        reply = _checked(client.request(body))
+    return CommandResult(p.to_builtins(reply), reply.message)
+
+
+def _stop(args: argparse.Namespace) -> CommandResult:
+    return _simple(args, p.StopRequest(args.reason))
+
+
+def _estop(args: argparse.Namespace) -> CommandResult:
+    return _simple(args, p.EStopRequest(args.reason))
+
+
+def _reset(args: argparse.Namespace) -> CommandResult:
+    truck, _, winch = args.target.partition("/")
+    return _simple(args, _body(p.ResetRequest, truck=truck, winch=winch))
+
+
+def _home(args: argparse.Namespace) -> CommandResult:
+    truck, winch = args.pair
+    return _simple(args, _body(p.HomeRequest, truck=truck, winch=winch, length_m=args.length))
+
+
+def _jog(args: argparse.Namespace) -> CommandResult:
+    truck, winch = args.pair
+    return _simple(args, _body(p.JogRequest, truck=truck, winch=winch, rate_mps=args.rate, duration_s=args.duration))
+
+
+def _start_move(args: argparse.Namespace, body: msgspec.Struct) -> CommandResult:
+    with _client(args) as client:
+        reply = _checked(client.request(body))
+        if not args.wait:
+            return CommandResult(p.to_builtins(reply), reply.message)
+        move = _wait_for_move(client, reply.move_id)
+    payload = {**p.to_builtins(reply), "move": move}
+    text = f"{reply.message}\nmove {reply.move_id} {move['state']}: {move['reason']}"
+    return CommandResult(payload, text, exit_code=0 if move["state"] == "done" else 3)
+
+
+def _wait_for_move(client: CoordinatorClient, move_id: str) -> dict[str, Any]:
+    """Poll status until move ``move_id`` has ended; its final status."""
+    while True:
+        status = _checked(client.request(p.StatusRequest())).data
+        move = status.get("move") or {}
+        if move.get("move_id") != move_id:
+            return {"move_id": move_id, "state": "unknown", "reason": "the coordinator no longer reports this move"}
+        if move["state"] not in _ACTIVE_MOVE_STATES:
+            return move
+        time.sleep(_WAIT_POLL_S)
+
+
+def _move(args: argparse.Namespace) -> CommandResult:
+    return _start_move(args, _body(p.MoveRequest, target_m=tuple(args.target), speed_mps=args.speed,
+                                   accel_mps2=args.accel))
+
+
+def lawnmower(polygon_m: np.ndarray, height_m: float, spacing_m: float,
+              inside: Any = None) -> list[tuple[float, float, float]]:
+    """Waypoints of a lawnmower path over a polygon (k, 2): passes along x, ``spacing_m`` apart in y.
+
+    Each pass is clipped to the polygon (and to ``inside(points (N, 3)) -> bool (N,)`` if given, sampled
+    every spacing / 10); passes alternate direction. Empty when nothing of the area is reachable.
+    """
+    from coordinator.site import polygon_contains
+
+    if not spacing_m > 0:
+        raise InputError(f"--spacing must be > 0, got {spacing_m}")
+    y_low, y_high = polygon_m[:, 1].min(), polygon_m[:, 1].max()
+    x_low, x_high = polygon_m[:, 0].min(), polygon_m[:, 0].max()
+    passes = int(np.floor((y_high - y_low) / spacing_m)) + 1
+    if passes > 1000:
+        raise InputError(f"--spacing {spacing_m} m gives {passes} passes over the area; use a larger spacing")
+    xs = np.linspace(x_low, x_high, max(2, int(np.ceil((x_high - x_low) / (spacing_m / 10))) + 1))
+    waypoints: list[tuple[float, float, float]] = []
+    margin_m = 0.5 * ((y_high - y_low) - (passes - 1) * spacing_m)  # centre the passes in y
+    for number in range(passes):
+        y = y_low + margin_m + number * spacing_m
+        points = np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, height_m)])
+        keep = polygon_contains(polygon_m, points[:, :2])
+        if inside is not None:
+            keep &= inside(points)
+        if not keep.any():
+            continue
+        first, last = np.flatnonzero(keep)[[0, -1]]
+        segment = [tuple(points[first]), tuple(points[last])]
+        waypoints.extend(segment if len(waypoints) // 2 % 2 == 0 else segment[::-1])
+    return [tuple(float(v) for v in point) for point in waypoints]
+
+
+def _scan(args: argparse.Namespace) -> CommandResult:
+    if args.area == ["site"]:
+        if not args.site:
+            raise InputError("scan site: needs --site SITE.toml (the search area comes from the site file)")
+        from coordinator.site import load_site
+
+        polygon = load_site(args.site).search_area_m
+    else:
+        try:
+            polygon = np.array([_vertex(text) for text in args.area])
+        except argparse.ArgumentTypeError as error:
+            raise InputError(f"scan: {error}") from None
+        if len(polygon) < 3:
+            raise InputError("scan: the area needs at least 3 vertices X,Y (or 'site')")
+    inside = None
+    if args.robot:
+        from coordinator.robot import load_robot
+        from coordinator.statics import wrench_feasible
+
+        robot = load_robot(args.robot)
+        inside = lambda points: wrench_feasible(robot, points)  # noqa: E731
+    waypoints = lawnmower(polygon, args.height, args.spacing, inside)
+    if not waypoints:
+        raise InputError(f"scan: no part of the area is reachable at z = {args.height} m")
+    return _start_move(args, _body(p.PathRequest, waypoints_m=waypoints, speed_mps=args.speed, accel_mps2=args.accel))
+
+
+def _status(args: argparse.Namespace) -> CommandResult:
+    with _client(args) as client:
+        if args.once or args.json:
+            status = _checked(client.request(p.StatusRequest())).data
+            return CommandResult(status, format_status(status))
+        status: dict[str, Any] = {}
+        try:
+            while True:
+                status = _checked(client.request(p.StatusRequest())).data
+                sys.stdout.write("\x1b[H\x1b[2J" + format_status(status) + "\n")
+                sys.stdout.flush()
+                time.sleep(args.interval)
+        except KeyboardInterrupt:
+            return CommandResult(status, "")
+
+
+def _number(value: float | None, fmt: str, scale: float = 1.0) -> str:
+    return "-" if value is None else format(value * scale, fmt)
+
+
+def format_status(status: dict[str, Any]) -> str:
+    """The status reply as a table for a terminal."""
+    lines = [f"site {status['site']}  robot {status['robot']} ({status['robot_hash'][:12]})  "
+             f"e-stop {'LATCHED: ' + status['estop_reason'] if status['estop_latched'] else 'clear'}  "
+             f"ready {'yes' if status['ready'] else 'no'}"]
+    header = (f"{'truck':<8}{'present':<9}{'offset ms':>10}{'unc ms':>8}{'age ms':>8}  {'winch':<6}{'length m':>10}"
+              f"{'rate m/s':>10}{'tension N':>11}  {'state':<20}{'homed':<6}{'auth s':>7}  fault")
+    lines += ["", header]
+    for truck in status["trucks"]:
+        offset, uncertainty = truck["clock_offset_s"], truck["clock_uncertainty_s"]
+        base = (f"{truck['name']:<8}{'yes' if truck['present'] else 'NO':<9}"
+                f"{_number(offset, '.3f', 1e3):>10}{_number(uncertainty, '.3f', 1e3):>8}"
+                f"{_number(truck['telemetry_age_s'], '.0f', 1e3):>8}  ")
+        if not truck["winches"]:
+            lines.append(base + (truck["absent_reason"] or "no telemetry"))
+        for winch in truck["winches"]:
+            lines.append(base + f"{winch['winch']:<6}{winch['length_m']:>10.3f}{winch['rate_mps']:>10.3f}"
+                                f"{winch['tension_n']:>11.1f}  {winch['drive_state'][:19]:<20}"
+                                f"{'yes' if winch['homed'] else 'NO':<6}{_number(winch['authority_left_s'], '.2f'):>7}"
+                                f"  {winch['fault']}")
+            base = " " * len(base)
+    estimate = status.get("estimate")
+    lines.append("")
+    if estimate:
+        x, y, z = estimate["position_m"]
+        lines.append(f"end-effector ({x:.3f}, {y:.3f}, {z:.3f}) m  speed {estimate['speed_mps']:.3f} m/s  "
+                     f"residual {estimate['residual_m'] * 1e3:.1f} mm")
+    else:
+        lines.append(f"end-effector unknown: {status.get('estimate_error', '')}")
+    move = status.get("move")
+    if move:
+        lines.append(f"move {move['move_id']} {move['state']} {move['progress'] * 100:.0f} % of "
+                     f"{move['duration_s']:.1f} s{': ' + move['reason'] if move['reason'] else ''}")
+    for fault in status.get("faults", []):
+        lines.append(f"FAULT {fault}")
+    if not status["ready"]:
+        lines.append("not ready to move: " + "; ".join(status["not_ready"]))
+    return "\n".join(lines)

@@ -1,0 +1,599 @@
+"""The coordinator service ``rdcr-coordinator``: operator requests in, the fleet driven, every decision audited.
+
+::
+
+    rdcr-coordinator --site SITE.toml --robot ROBOT.toml --keys KEYS.toml --listen tcp/127.0.0.1:7447 \\
+                     [--connect ENDPOINT ...] [--audit-log FILE] [--state-dir DIR] [--log-level info]
+
+One Zenoh session carries a queryable on ``coordinator_request_key(site)`` answering every
+``OperatorRequest`` with an ``OperatorReply`` (``ok``, or ``code`` = invalid_input / refused /
+refused_path / no_forward_solution / internal and a message naming what and where), a liveliness token
+on ``coordinator_presence_key(site)``, the ``FleetLink`` to the trucks and the ``Estimator`` publishing
+``Estimate`` at ~25 Hz. Requests are handled one at a time, in arrival order, on one worker thread.
+A supervisor thread (every ``supervise_period_s``) checks the fleet and keeps the running move's
+streaming and authority going (``coordinator.motion``), pulling authority in on the first problem.
+
+A ``MoveRequest``/``PathRequest`` reply returns as soon as the move is started (move_id, planned
+duration, ramp); the operator polls ``StatusRequest`` for its state. The e-stop latch persists in
+``STATE_DIR/estop.json`` across restarts until a fleet-wide Reset. SIGTERM/SIGINT: authority is pulled
+in (the end-effector stops on its path), then the service exits 0. docs/coordinator.md has the details.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import logging
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+import zenoh
+
+from coordinator.audit import AuditLog
+from coordinator.errors import InputError, RdcrError, Refusal
+from coordinator.estimator import Estimator, EstimatorConfig, PairReading
+from coordinator.fleet import FleetConfig, FleetLink
+from coordinator.motion import MotionConfig, MoveRunner
+from coordinator.planner import MotionLimits, PlannerConfig, plan_path
+from coordinator.robot import Robot, load_robot
+from coordinator.site import Site, load_site
+from coordinator.zenoh_session import open_session
+from firmware_host import protocol as p
+from firmware_host.keys import KeyFileError, Keyring, load_keyring
+
+log = logging.getLogger(__name__)
+
+REPLY_SENDER = "coordinator"
+_MAX_QUEUED_REQUESTS = 64
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Everything tunable of the coordinator service (SI units, coordinator clock)."""
+
+    max_clock_uncertainty_s: float = 1e-3
+    max_start_speed_mps: float = 0.02  # a move starts only from (near) rest
+    supervise_period_s: float = 0.02
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    fleet: FleetConfig = field(default_factory=FleetConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+
+def _default_state_dir() -> Path:
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+    return Path(base) / "rdcr"
+
+
+class EStopLatch:
+    """The coordinator's e-stop latch, persisted (atomically) so that a restart stays latched."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.latched, self.reason = False, ""
+        try:
+            data = json.loads(path.read_text())
+            self.latched, self.reason = bool(data["latched"]), str(data.get("reason", ""))
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            # An unreadable latch file fails safe: latched.
+            self.latched, self.reason = True, f"e-stop state file {path} unreadable ({error}); reset to clear"
+
+    def set(self, latched: bool, reason: str = "") -> None:
+        """Latch or clear, and persist."""
+        self.latched, self.reason = latched, reason
+        data = {"latched": latched, "reason": reason,
+                "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+        temporary = self.path.with_suffix(".tmp")
+        with open(temporary, "w", encoding="utf-8") as file:
+            json.dump(data, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, self.path)
+
+
+class Coordinator:
+    """The coordinator: request handling, move preconditions and orchestration, status; one Zenoh session.
+
+    ``start()`` declares everything and starts the threads; ``close()`` pulls authority in and undeclares
+    (the session is the caller's). ``handle(payload)`` answers one raw request (also usable in-process).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        site: Site,
+        robot: Robot,
+        keyring: Keyring,
+        *,
+        audit_log: str | Path | None = None,
+        state_dir: str | Path | None = None,
+        config: ServiceConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.session = session
+        self.site = site
+        self.robot = robot
+        self.robot_hash = robot.model_hash()
+        self.config = config or ServiceConfig()
+        self.clock = clock
+        unknown = [pair.key for pair in robot.pairs if pair.truck not in site.truck_names]
+        if unknown:
+            raise InputError(f"{robot.source}: pair(s) {', '.join(unknown)} "
+                             f"use trucks not in the site file {site.source} ({', '.join(site.truck_names)})")
+        self.state_dir = Path(state_dir) if state_dir is not None else _default_state_dir()
+        try:
+            self.state_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise InputError(f"cannot create state directory {self.state_dir}: {error.strerror or error}") from None
+        self.audit = AuditLog(audit_log if audit_log is not None else self.state_dir / "audit.jsonl")
+        self.estop = EStopLatch(self.state_dir / "estop.json")
+        self.request_key = p.coordinator_request_key(site.name)
+        self.fleet = FleetLink(session, site.name, site.truck_names, keyring, self.robot_hash,
+                               config=self.config.fleet, clock=clock, on_truck_lost=self._on_truck_lost,
+                               on_fault=lambda record: self._stop_for(f"fault {record.describe()}"))
+        self.runner = MoveRunner(self.fleet, self.config.motion, clock)
+        self._replies = p.Outbox(REPLY_SENDER, clock=time.time)
+        self.estimator = Estimator(robot, self._pair_readings, self._publish_estimate,
+                                   config=self.config.estimator, clock=clock)
+        self._requests: queue.Queue[zenoh.Query] = queue.Queue(_MAX_QUEUED_REQUESTS)
+        self._stopping = threading.Event()
+        self._threads = [threading.Thread(target=self._serve, name="coordinator-requests", daemon=True),
+                         threading.Thread(target=self._supervise, name="coordinator-supervisor", daemon=True)]
+        self._declared: list[Any] = []
+        self._estimate_publisher: zenoh.Publisher | None = None
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def start(self) -> None:
+        """Join the fleet, start the estimator and threads, then answer requests and show presence."""
+        self.fleet.start()
+        self._estimate_publisher = self.session.declare_publisher(p.estimate_key(self.site.name))
+        self.estimator.start()
+        for thread in self._threads:
+            thread.start()
+        self._declared.append(self.session.declare_queryable(self.request_key, self._enqueue))
+        self._declared.append(self.session.liveliness().declare_token(p.coordinator_presence_key(self.site.name)))
+        log.info("coordinator of site %s (robot %s, %s) answering on %s", self.site.name, self.robot.name,
+                 self.robot_hash[:12], self.request_key)
+
+    def close(self, reason: str = "coordinator shutting down") -> None:
+        """Stop motion on its path (authority pulled in), wait for the pull-in to take effect, undeclare."""
+        move = self.runner.active()
+        self.runner.pull_in(reason)
+        if move is not None and move.authority_s is not None:
+            deadline = move.authority_s
+            while self.clock() < deadline:
+                time.sleep(0.005)
+        self._stopping.set()
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as error:
+                log.debug("undeclare: %s", error)
+        self._declared.clear()
+        for thread in self._threads:
+            if thread.is_alive():
+                thread.join(timeout=2.0)
+        self.estimator.close()
+        if self._estimate_publisher is not None:
+            self._estimate_publisher.undeclare()
+        self.fleet.close()
+        self.audit.close()
+
+    # --- fleet data ----------------------------------------------------------------------------
+    def _pair_readings(self) -> dict[str, PairReading]:
+        """Fresh telemetry of the robot's pairs (stale or missing ones left out)."""
+        readings = {}
+        views = {view.name: view for view in self.fleet.views()}
+        for pair in self.robot.pairs:
+            view = views[pair.truck]
+            winch = view.winch(pair.winch)
+            age_s = view.telemetry_age_s
+            if winch is None or age_s is None or age_s > self.config.fleet.telemetry_max_age_s:
+                continue
+            readings[pair.key] = PairReading(winch.length_m, winch.rate_mps, winch.tension_n)
+        return readings
+
+    def _publish_estimate(self, estimate: p.Estimate) -> None:
+        if self._estimate_publisher is not None:
+            self._estimate_publisher.put(self._replies.pack(p.estimate_key(self.site.name), estimate))
+
+    def _faults(self, views: dict[str, Any]) -> list[str]:
+        """Active faults of the robot's trucks: reported faults, winch faults in telemetry, snagged pairs."""
+        faults = [f"fault {record.describe()}" for truck in dict.fromkeys(pair.truck for pair in self.robot.pairs)
+                  for record in views[truck].faults]
+        for pair in self.robot.pairs:
+            winch = views[pair.truck].winch(pair.winch)
+            if views[pair.truck].present and winch is not None and winch.fault:
+                faults.append(f"pair {pair.key}: fault {winch.fault}")
+        state = self.estimator.latest()
+        if state is not None:
+            faults.extend(state.snags)
+        return faults
+
+    def _fleet_problems(self) -> list[str]:
+        """Why a move could not run now (empty when every truck of the robot is ready)."""
+        problems = []
+        views = {view.name: view for view in self.fleet.views()}
+        for truck in dict.fromkeys(pair.truck for pair in self.robot.pairs):
+            view = views[truck]
+            if not view.present:
+                problems.append(f"truck {truck} not present: {view.absent_reason}")
+                continue
+            if view.presence is None:
+                problems.append(f"truck {truck}: no Presence heartbeat yet (its winch limits are unknown)")
+            if view.clock_uncertainty_s is None:
+                problems.append(f"truck {truck}: clock not synchronised yet")
+            elif view.clock_uncertainty_s > self.config.max_clock_uncertainty_s:
+                problems.append(f"truck {truck}: clock uncertainty {view.clock_uncertainty_s * 1e3:.2f} ms exceeds "
+                                f"{self.config.max_clock_uncertainty_s * 1e3:.2f} ms")
+            if view.telemetry_age_s is None:
+                problems.append(f"truck {truck}: no telemetry yet")
+            elif view.telemetry_age_s > self.config.fleet.telemetry_max_age_s:
+                problems.append(f"truck {truck}: telemetry {view.telemetry_age_s:.2f} s old "
+                                f"(limit {self.config.fleet.telemetry_max_age_s} s)")
+        for pair in self.robot.pairs:
+            view = views[pair.truck]
+            if view.present and view.telemetry is not None and view.winch(pair.winch) is None:
+                problems.append(f"pair {pair.key}: truck {pair.truck} reports no winch {pair.winch}")
+        return problems + self._faults(views)
+
+    def _move_problems(self) -> list[str]:
+        """Everything that forbids starting a move now."""
+        problems = []
+        if self.estop.latched:
+            problems.append(f"e-stop latched ({self.estop.reason or 'no reason given'}); reset first")
+        move = self.runner.active()
+        if move is not None:
+            problems.append(f"move {move.move_id} is still {move.state}; stop it first")
+        problems.extend(self._fleet_problems())
+        views = {view.name: view for view in self.fleet.views()}
+        for pair in self.robot.pairs:
+            winch = views[pair.truck].winch(pair.winch)
+            if views[pair.truck].present and winch is not None and not winch.homed:
+                problems.append(f"pair {pair.key}: winch not homed")
+        if self.estimator.latest() is None:
+            problems.append(f"no position estimate: {self.estimator.error}")
+        return problems
+
+    # --- supervision ---------------------------------------------------------------------------
+    def _stop_for(self, reason: str) -> None:
+        if self.runner.active() is not None:
+            self.runner.pull_in(reason)
+
+    def _on_truck_lost(self, truck: str, why: str) -> None:
+        self._stop_for(f"truck {truck} lost: {why}")
+
+    def _supervise(self) -> None:
+        while not self._stopping.wait(self.config.supervise_period_s):
+            try:
+                move = self.runner.active()
+                if move is None:
+                    continue
+                self.runner.tick(self._fleet_problems())
+                state = self.estimator.latest()
+                self.runner.check_arrival(None if state is None else state.position_m)
+            except Exception:  # the supervisor must keep running; a failure here is a bug to see in the log
+                log.exception("supervisor cycle failed")
+
+    # --- requests ------------------------------------------------------------------------------
+    def _enqueue(self, query: zenoh.Query) -> None:
+        try:
+            self._requests.put_nowait(query)
+        except queue.Full:
+            self._reply(query, p.OperatorReply(ok=False, code="busy", message="coordinator busy: too many requests"))
+
+    def _serve(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                query = self._requests.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                self._reply(query, self.handle(query.payload, str(query.key_expr)))
+            except Exception:
+                log.exception("request handling failed")
+
+    def _reply(self, query: zenoh.Query, reply: p.OperatorReply) -> None:
+        try:
+            query.reply(query.key_expr, self._replies.pack(self.request_key, reply))
+        finally:
+            query.drop()
+
+    def handle(self, payload: Any, key_expr: str | None = None) -> p.OperatorReply:
+        """Answer one raw request payload; never raises. Every command (not status) is audited."""
+        key_expr = key_expr or self.request_key
+        try:
+            message = p.unpack(payload, key_expr, p.OperatorRequest)
+        except p.ProtocolError as error:
+            reply = p.OperatorReply(ok=False, code="invalid_input", message=f"bad request: {error.detail}")
+            self._audit(_requester(payload), {"type": "malformed", "bytes": _length(payload)}, reply)
+            return reply
+        except Exception as error:  # e.g. a payload type zenoh should never hand us
+            return p.OperatorReply(ok=False, code="invalid_input", message=f"bad request: {error}")
+        body = message.body
+        try:
+            reply = self._dispatch(body)
+        except RdcrError as error:
+            reply = p.OperatorReply(ok=False, code=error.code, message=str(error))
+        except Exception as error:
+            log.exception("request %s failed", type(body).__name__)
+            reply = p.OperatorReply(ok=False, code="internal",
+                                    message=f"internal error: {type(error).__name__}: {error}")
+        if not isinstance(body, p.StatusRequest):
+            self._audit(message.header.sender, p.to_builtins(body), reply)
+        return reply
+
+    def _audit(self, requester: str, request: dict[str, Any], reply: p.OperatorReply) -> None:
+        try:
+            self.audit.record(requester, request, reply.ok, code=reply.code, reason=reply.message,
+                              move_id=reply.move_id)
+        except (OSError, ValueError) as error:
+            log.error("audit log write failed: %s", error)
+
+    def _dispatch(self, body: Any) -> p.OperatorReply:
+        if isinstance(body, p.StatusRequest):
+            return p.OperatorReply(ok=True, data=self.status())
+        if isinstance(body, p.MoveRequest):
+            return self._move([body.target_m], body)
+        if isinstance(body, p.PathRequest):
+            if not body.waypoints_m:
+                raise InputError("path request: no waypoints")
+            return self._move(body.waypoints_m, body)
+        if isinstance(body, p.StopRequest):
+            text = self.runner.pull_in(f"operator stop{': ' + body.reason if body.reason else ''}")
+            return p.OperatorReply(ok=True, message=text)
+        if isinstance(body, p.EStopRequest):
+            return self._estop(body.reason)
+        if isinstance(body, p.ResetRequest):
+            return self._reset(body.truck, body.winch)
+        if isinstance(body, p.JogRequest):
+            return self._jog(body)
+        if isinstance(body, p.HomeRequest):
+            return self._home(body)
+        raise InputError(f"unsupported request {type(body).__name__}")
+
+    def _limits(self, request: p.MoveRequest | p.PathRequest) -> MotionLimits:
+        """The configured limits, lowered (never raised) by the request's non-zero ones."""
+        base = self.config.planner.limits
+        asked = (request.speed_mps, request.accel_mps2, request.jerk_mps3)
+        values = [min(b, a) if a > 0 else b for a, b in zip(asked, (base.speed_mps, base.accel_mps2, base.jerk_mps3),
+                                                            strict=True)]
+        return MotionLimits(*values)
+
+    def _move(self, targets: list[tuple[float, float, float]],
+              request: p.MoveRequest | p.PathRequest) -> p.OperatorReply:
+        problems = self._move_problems()
+        if problems:
+            raise Refusal("move refused: " + "; ".join(problems))
+        state = self.estimator.latest()
+        assert state is not None
+        speed = float(np.linalg.norm(state.velocity_mps))
+        if speed > self.config.max_start_speed_mps:
+            raise Refusal(f"move refused: the end-effector is moving at {speed:.3f} m/s; wait for it to settle")
+        views = {view.name: view for view in self.fleet.views()}
+        truck_limits = {pair.key: limits for pair in self.robot.pairs
+                        if (limits := views[pair.truck].limits(pair.winch)) is not None}
+        config = dataclasses.replace(self.config.planner, limits=self._limits(request))
+        started = time.perf_counter()
+        plan = plan_path(self.robot, np.vstack([state.position_m[None], np.asarray(targets, dtype=float)]), config,
+                         truck_limits=truck_limits)
+        plan_s = time.perf_counter() - started
+        move = self.runner.start(plan, targets[-1])
+        return p.OperatorReply(
+            ok=True, move_id=move.move_id,
+            message=f"move {move.move_id} started: {plan.duration_s:.2f} s to "
+                    f"({', '.join(f'{v:.3f}' for v in targets[-1])}) m, peak {plan.peak_speed_mps:.2f} m/s",
+            data={"move_id": move.move_id, "duration_s": plan.duration_s, "ramp_s": plan.ramp_s,
+                  "start_m": state.position_m.tolist(), "target_m": list(targets[-1]),
+                  "peak_speed_mps": plan.peak_speed_mps, "plan_s": plan_s,
+                  "limits": {"speed_mps": plan.limits.speed_mps, "accel_mps2": plan.limits.accel_mps2,
+                             "jerk_mps3": plan.limits.jerk_mps3}})
+
+    def _send_all(self, body: msgspec.Struct, trucks: list[str]) -> list[str]:
+        """Send one command to each truck; the ones that could not be reached, with why."""
+        failed = []
+        for truck in trucks:
+            try:
+                self.fleet.send(truck, body)
+            except (RuntimeError, KeyError, zenoh.ZError) as error:
+                failed.append(f"{truck} ({error})")
+        return failed
+
+    def _estop(self, reason: str) -> p.OperatorReply:
+        text = self.runner.pull_in(f"e-stop: {reason or 'operator'}")
+        self.estop.set(True, reason or "operator e-stop")
+        failed = self._send_all(p.EStop(reason), self.fleet.truck_names)
+        message = f"e-stop latched; {text}"
+        if failed:
+            message += f"; EStop not delivered to {', '.join(failed)}"
+        return p.OperatorReply(ok=True, message=message, data={"unreached": failed})
+
+    def _check_truck(self, truck: str) -> None:
+        if truck not in self.fleet.truck_names:
+            raise InputError(f"unknown truck {truck!r} (site {self.site.name} has {', '.join(self.fleet.truck_names)})")
+
+    def _check_winch(self, truck: str, winch: str) -> None:
+        self._check_truck(truck)
+        view = self.fleet.view(truck)
+        known = [w.winch for w in view.presence.winches] if view.presence else [
+            pair.winch for pair in self.robot.pairs if pair.truck == truck]
+        if winch not in known:
+            raise InputError(f"unknown winch {winch!r} on truck {truck} (it has {', '.join(known) or 'none known'})")
+
+    def _reset(self, truck: str, winch: str) -> p.OperatorReply:
+        if truck:
+            self._check_truck(truck)
+            if winch:
+                self._check_winch(truck, winch)
+        elif winch:
+            raise InputError("reset: a winch needs its truck")
+        if self.runner.active() is not None:
+            raise Refusal(f"reset refused: move {self.runner.active().move_id} is still active; stop it first")
+        trucks = [truck] if truck else self.fleet.truck_names
+        failed = self._send_all(p.Reset(winch), trucks)
+        self.fleet.clear_faults(truck, winch)
+        parts = []
+        if not truck and self.estop.latched:
+            self.estop.set(False)
+            parts.append("e-stop latch cleared")
+        reached = [name for name in trucks if not any(text.startswith(f"{name} ") for text in failed)]
+        if reached:
+            parts.append(f"Reset sent to {', '.join(reached)}")
+        if failed:
+            parts.append(f"not delivered to {', '.join(failed)}")
+        return p.OperatorReply(ok=not failed, code="ok" if not failed else "refused", message="; ".join(parts))
+
+    def _manual_preconditions(self, truck: str, what: str) -> None:
+        problems = []
+        if self.estop.latched:
+            problems.append(f"e-stop latched ({self.estop.reason}); reset first")
+        if self.runner.active() is not None:
+            problems.append(f"move {self.runner.active().move_id} is active")
+        view = self.fleet.view(truck)
+        if not view.present:
+            problems.append(f"truck {truck} not present: {view.absent_reason}")
+        elif view.clock_uncertainty_s is None:
+            problems.append(f"truck {truck}: clock not synchronised yet")
+        if problems:
+            raise Refusal(f"{what} refused: " + "; ".join(problems))
+
+    def _jog(self, request: p.JogRequest) -> p.OperatorReply:
+        self._check_winch(request.truck, request.winch)
+        what = f"jog {request.truck}/{request.winch}"
+        self._manual_preconditions(request.truck, what)
+        until_s = self.fleet.to_truck_s(request.truck, self.clock() + request.duration_s)
+        self.fleet.send(request.truck, p.Jog(request.winch, request.rate_mps, until_s))
+        return p.OperatorReply(ok=True, message=f"{what} at {request.rate_mps:+.3f} m/s for {request.duration_s} s")
+
+    def _home(self, request: p.HomeRequest) -> p.OperatorReply:
+        self._check_winch(request.truck, request.winch)
+        what = f"home {request.truck}/{request.winch}"
+        self._manual_preconditions(request.truck, what)
+        self.fleet.send(request.truck, p.Home(request.winch, request.length_m))
+        return p.OperatorReply(ok=True, message=f"{what} at {request.length_m:.3f} m sent (watch status for homed)")
+
+    # --- status --------------------------------------------------------------------------------
+    def status(self) -> dict[str, Any]:
+        """The coordinator's state as plain data (trucks, clocks, telemetry, move, estimate, faults)."""
+        now = self.clock()
+        trucks = []
+        for view in self.fleet.views():
+            try:
+                truck_now = self.fleet.to_truck_s(view.name, now)
+            except RuntimeError:
+                truck_now = None
+            winches = []
+            for winch in view.telemetry.winches if view.telemetry else []:
+                left = None
+                if winch.authority_until_s is not None and truck_now is not None:
+                    left = winch.authority_until_s - truck_now
+                winches.append({"winch": winch.winch, "length_m": winch.length_m, "rate_mps": winch.rate_mps,
+                                "tension_n": winch.tension_n, "drive_state": winch.drive_state,
+                                "homed": winch.homed, "fault": winch.fault, "authority_left_s": left})
+            trucks.append({
+                "name": view.name, "present": view.present, "absent_reason": view.absent_reason,
+                "clock_offset_s": view.clock_offset_s, "clock_uncertainty_s": view.clock_uncertainty_s,
+                "telemetry_age_s": view.telemetry_age_s,
+                "robot_hash": view.presence.robot_hash if view.presence else "",
+                "model_ok": bool(view.presence) and view.presence.robot_hash == self.robot_hash,
+                "winches": winches, "faults": [record.describe() for record in view.faults],
+            })
+        move = self.runner.current()
+        state = self.estimator.latest()
+        not_ready = self._move_problems()
+        return {
+            "site": self.site.name,
+            "robot": self.robot.name,
+            "robot_hash": self.robot_hash,
+            "estop_latched": self.estop.latched,
+            "estop_reason": self.estop.reason,
+            "trucks": trucks,
+            "move": None if move is None else move.as_dict(now),
+            "estimate": None if state is None else {**state.as_dict(), "age_s": now - state.time_s},
+            "estimate_error": self.estimator.error,
+            "faults": self._faults({view.name: view for view in self.fleet.views()}),
+            "ready": not not_ready,
+            "not_ready": not_ready,
+        }
+
+
+def _length(payload: Any) -> int:
+    try:
+        return len(bytes(payload)) if not hasattr(payload, "to_bytes") else len(payload.to_bytes())
+    except (TypeError, ValueError):
+        return -1
+
+
+def _requester(payload: Any) -> str:
+    """The sender named in a payload's header, if the header at least decodes; else "?"."""
+    try:
+        raw = payload.to_bytes() if hasattr(payload, "to_bytes") else bytes(payload)
+        envelope = msgspec.msgpack.decode(raw, type=p.Envelope)
+        return msgspec.msgpack.decode(bytes(envelope.header), type=p.Header).sender
+    except (msgspec.DecodeError, msgspec.ValidationError, TypeError, ValueError):
+        return "?"
+
+
+# ------------------------------------------------------------------------------------ entry point
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``rdcr-coordinator`` command line."""
+    parser = argparse.ArgumentParser(prog="rdcr-coordinator", description="RDCR coordinator service")
+    parser.add_argument("--site", required=True, help="site file (TOML)")
+    parser.add_argument("--robot", required=True, help="robot file (TOML)")
+    parser.add_argument("--keys", required=True, help="site key file (TOML, mode 0600)")
+    parser.add_argument("--listen", action="append", default=[], help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
+    parser.add_argument("--audit-log", help="audit log file (JSON lines; default STATE_DIR/audit.jsonl)")
+    parser.add_argument("--state-dir", help=f"state directory (default {_default_state_dir()})")
+    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the service until SIGTERM/SIGINT; exit 0 after stopping motion, 2 on bad input."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        site, robot = load_site(args.site), load_robot(args.robot)
+        keyring = load_keyring(args.keys)
+        session = open_session(listen=args.listen, connect=args.connect)
+    except (RdcrError, KeyFileError) as error:
+        print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
+        sys.exit(2)
+    try:
+        coordinator = Coordinator(session, site, robot, keyring, audit_log=args.audit_log, state_dir=args.state_dir)
+        coordinator.start()
+    except RdcrError as error:
+        print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
+        session.close()
+        sys.exit(2)
+    print(f"rdcr-coordinator: ready on {', '.join(args.listen + args.connect)} (site {site.name})", flush=True)
+    while not stop.wait(0.5):
+        pass
+    log.info("signal received: stopping")
+    coordinator.close("coordinator shutting down (signal)")
+    session.close()
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()

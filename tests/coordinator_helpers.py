@@ -1,0 +1,183 @@
+"""Test helpers for the coordinator: the service as a subprocess, a client, and a minimal truck peer.
+
+``TruckPeer`` is a test-only stand-in for a truck agent's fleet link (the real one needs the HIL world):
+its own Zenoh session and skewed clock, a liveliness token, Presence and Telemetry of a platform held at
+rest at one position (lengths by inverse kinematics, tensions by statics), the protocol's own clock
+responder, and a command subscriber that checks every command with the real ``CommandVerifier`` and
+records it. It does not play trajectories back.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from coordinator.kinematics import inverse_kinematics
+from coordinator.robot import Robot
+from coordinator.statics import cable_tensions
+from coordinator.zenoh_session import open_session
+from firmware_host import protocol as p
+from firmware_host.clock import Clock
+from firmware_host.keys import Keyring
+
+ROOT = Path(__file__).resolve().parent.parent
+SITE_FILE = ROOT / "examples" / "site-paper.toml"
+ROBOT_FILE = ROOT / "examples" / "paper-triangle.toml"
+SITE_NAME = "paper-example"
+READY_TIMEOUT_S = 30.0
+
+
+def wait_for(condition: Callable[[], object], timeout_s: float, what: str, period_s: float = 0.02) -> object:
+    """Poll ``condition`` until it returns something truthy; AssertionError naming ``what`` on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(period_s)
+
+
+class ServiceProcess:
+    """``python -m coordinator.service`` in a subprocess; ``stop()`` sends SIGTERM and returns the exit code."""
+
+    def __init__(self, endpoint: str, keys: Path, state_dir: Path, *, robot: Path = ROBOT_FILE,
+                 site: Path = SITE_FILE, audit_log: Path | None = None) -> None:
+        self.endpoint = endpoint
+        self.audit_log = audit_log or state_dir / "audit.jsonl"
+        command = [sys.executable, "-m", "coordinator.service", "--site", str(site), "--robot", str(robot),
+                   "--keys", str(keys), "--listen", endpoint, "--state-dir", str(state_dir),
+                   "--audit-log", str(self.audit_log), "--log-level", "warning"]
+        self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                        cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self._ready = threading.Event()
+        self.stdout: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+        if not self._ready.wait(READY_TIMEOUT_S):
+            self.kill()
+            raise AssertionError(f"coordinator did not become ready: {self.stdout} {self.process.stderr.read()}")
+
+    def _read(self) -> None:
+        for line in self.process.stdout:
+            self.stdout.append(line)
+            if "ready on" in line:
+                self._ready.set()
+
+    def stop(self, timeout_s: float = 10.0) -> int:
+        """SIGTERM, wait, and the exit code (SIGKILL if it does not exit)."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+        try:
+            return self.process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise
+
+    def kill(self) -> None:
+        """SIGKILL (idempotent)."""
+        if self.process.poll() is None:
+            self.process.kill()
+            self.process.wait(5)
+
+
+@dataclass(frozen=True)
+class Received:
+    """One command a peer accepted: the truck-clock time it arrived and the message."""
+
+    time_s: float
+    message: p.Message
+
+    @property
+    def body(self) -> object:
+        return self.message.body
+
+
+def generous_limits(winch: str) -> p.WinchLimits:
+    """Winch limits that never bind in these tests."""
+    return p.WinchLimits(winch, min_length_m=0.5, max_length_m=90.0, max_speed_mps=3.0, max_accel_mps2=3.0,
+                         min_tension_n=0.0, max_tension_n=4000.0)
+
+
+class TruckPeer:
+    """A test-only truck on its own Zenoh session: presence, telemetry at rest, clock replies, command log."""
+
+    def __init__(self, endpoint: str, truck: str, robot: Robot, position_m: tuple[float, float, float],
+                 keyring: Keyring, *, offset_s: float = 0.0, homed: bool = True, heartbeat_period_s: float = 0.2,
+                 telemetry_period_s: float = 0.04, site: str = SITE_NAME) -> None:
+        self.truck = truck
+        self.site = site
+        self.clock = Clock(offset_s=offset_s)
+        self.heartbeat_period_s = heartbeat_period_s
+        self.telemetry_period_s = telemetry_period_s
+        self.homed = homed
+        self.tension_scale: dict[str, float] = {}
+        pairs = [index for index, pair in enumerate(robot.pairs) if pair.truck == truck]
+        lengths = inverse_kinematics(robot, np.array(position_m))[0]
+        tensions = cable_tensions(robot, np.array(position_m)).pair_tension_n[0]
+        self.winches = {robot.pairs[i].winch: (float(lengths[i]), float(tensions[i])) for i in pairs}
+        self.robot_hash = ""
+        self.received: list[Received] = []
+        self.verifier = p.CommandVerifier(keyring, clock=self.clock.now)
+        self.outbox = p.Outbox(truck, clock=self.clock.now)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.session = open_session(connect=[endpoint])
+        self._entities = [
+            p.declare_clock_responder(self.session, p.truck_key(site, truck, "clock"), self.clock.now, self.outbox),
+            self.session.declare_subscriber(p.truck_key(site, truck, "command"), self._on_command),
+            self.session.liveliness().declare_token(p.truck_key(site, truck, "presence")),
+        ]
+        self._thread = threading.Thread(target=self._report, daemon=True)
+        self._thread.start()
+
+    def _on_command(self, sample: object) -> None:
+        arrived_s = self.clock.now()
+        verdict = self.verifier.verify(sample.payload, str(sample.key_expr))
+        if verdict.accepted:
+            if isinstance(verdict.message.body, p.SetModel):
+                self.robot_hash = verdict.message.body.robot_hash
+            with self._lock:
+                self.received.append(Received(arrived_s, verdict.message))
+
+    def commands(self, kind: type) -> list[Received]:
+        """The accepted commands of one type, in arrival order."""
+        with self._lock:
+            return [r for r in self.received if isinstance(r.body, kind)]
+
+    def offset_now_s(self) -> float:
+        """This peer's clock minus the coordinator's (CLOCK_MONOTONIC is shared by every process)."""
+        return self.clock.now() - time.monotonic()
+
+    def _put(self, leaf: str, body: object) -> None:
+        key = p.truck_key(self.site, self.truck, leaf)
+        self.session.put(key, self.outbox.pack(key, body))
+
+    def _report(self) -> None:
+        next_presence_s = self.clock.now()
+        while not self._stop.wait(self.telemetry_period_s):
+            winches = [p.WinchTelemetry(name, length, 0.0, tension * self.tension_scale.get(name, 1.0),
+                                        "operation_enabled", self.homed)
+                       for name, (length, tension) in self.winches.items()]
+            self._put("telemetry", p.Telemetry(self.truck, winches, robot_hash=self.robot_hash))
+            if self.clock.now() >= next_presence_s:
+                next_presence_s = self.clock.now() + self.heartbeat_period_s
+                self._put("presence", p.Presence(self.truck, [generous_limits(w) for w in self.winches],
+                                                 self.heartbeat_period_s, self.robot_hash, "test-peer"))
+
+    def close(self) -> None:
+        """Stop reporting and close the session (the token vanishes at once, as for a closed agent)."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        self._thread.join(2.0)
+        self.session.close()

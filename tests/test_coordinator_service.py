@@ -1,0 +1,113 @@
+"""The coordinator service as a separate process: status, refusals, bad requests, audit log, clean exit."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import msgspec
+import pytest
+from coordinator_helpers import SITE_NAME, ServiceProcess
+
+from coordinator.audit import read_audit_log
+from coordinator.cli.fleet import CoordinatorClient
+from coordinator.zenoh_session import free_tcp_endpoint
+from firmware_host import protocol as p
+from firmware_host.keys import generate_key_file
+
+
+@pytest.fixture
+def service(tmp_path: Path):
+    generate_key_file(tmp_path / "keys.toml", "k1")
+    process = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
+    try:
+        yield process
+    finally:
+        process.kill()
+
+
+@pytest.fixture
+def client(service: ServiceProcess):
+    with CoordinatorClient(service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester") as connection:
+        yield connection
+
+
+def raw_request(client: CoordinatorClient, body_bytes: bytes) -> p.OperatorReply:
+    """Send a hand-made body (header and envelope built like the protocol does) and return the reply."""
+    header = msgspec.msgpack.encode(p.Header(p.PROTOCOL_VERSION, "tester", 7, 1, 0.0))
+    payload = msgspec.msgpack.encode(p.Envelope(msgspec.Raw(header), msgspec.Raw(body_bytes)))
+    key = p.coordinator_request_key(SITE_NAME)
+    replies = list(client.session.get(key, payload=payload, timeout=10.0))
+    assert len(replies) == 1 and replies[0].ok is not None
+    return p.unpack(replies[0].ok.payload, key, p.OperatorReply).body
+
+
+@pytest.mark.timeout(60)
+def test_status_names_missing_trucks_and_move_is_refused(service: ServiceProcess, client: CoordinatorClient):
+    status = client.request(p.StatusRequest())
+    assert status.ok
+    assert status.data["site"] == SITE_NAME and status.data["robot"] == "paper-triangle"
+    assert [truck["present"] for truck in status.data["trucks"]] == [False, False, False]
+    assert not status.data["ready"]
+
+    reply = client.request(p.MoveRequest(target_m=(1.0, 0.0, 3.0)))
+    assert not reply.ok and reply.code == "refused"
+    for truck in ("t1", "t2", "t3"):
+        assert f"truck {truck} not present" in reply.message
+    assert "no position estimate" in reply.message
+
+    entries = read_audit_log(service.audit_log)
+    assert [entry["request"]["type"] for entry in entries] == ["move"]  # status is not a command
+    assert entries[0]["requester"] == "tester" and entries[0]["accepted"] is False
+    assert "truck t1 not present" in entries[0]["reason"]
+
+
+@pytest.mark.timeout(60)
+def test_bad_requests_get_clear_codes(service: ServiceProcess, client: CoordinatorClient):
+    nan_move = msgspec.msgpack.encode({"type": "move", "target_m": [math.nan, 0.0, 3.0]})
+    reply = raw_request(client, nan_move)
+    assert not reply.ok and reply.code == "invalid_input"
+    assert "target_m" in reply.message and "finite" in reply.message
+
+    unknown = raw_request(client, msgspec.msgpack.encode({"type": "teleport", "where": 1}))
+    assert not unknown.ok and unknown.code == "invalid_input"
+
+    key = p.coordinator_request_key(SITE_NAME)
+    garbage = list(client.session.get(key, payload=b"\x93not msgpack at all", timeout=10.0))
+    garbage_reply = p.unpack(garbage[0].ok.payload, key, p.OperatorReply).body
+    assert not garbage_reply.ok and garbage_reply.code == "invalid_input"
+
+    # A truck the site does not have: invalid input naming the site's trucks.
+    jog = client.request(p.JogRequest(truck="t9", winch="w1", rate_mps=0.1, duration_s=1.0))
+    assert not jog.ok and jog.code == "invalid_input" and "t9" in jog.message and "t1" in jog.message
+
+    assert client.request(p.StatusRequest()).ok  # still serving
+    entries = read_audit_log(service.audit_log)
+    assert [entry["accepted"] for entry in entries] == [False, False, False, False]
+    assert entries[0]["requester"] == "tester" and entries[0]["request"]["type"] == "malformed"
+    assert entries[2]["requester"] == "?"  # not even a header
+    assert entries[3]["request"] == p.to_builtins(p.JogRequest("t9", "w1", 0.1, 1.0))
+
+
+@pytest.mark.timeout(60)
+def test_estop_latches_across_restart_and_sigterm_exits_zero(tmp_path: Path):
+    generate_key_file(tmp_path / "keys.toml", "k1")
+    first = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
+    try:
+        with CoordinatorClient(first.endpoint, SITE_NAME, timeout_s=10.0) as client:
+            assert client.request(p.EStopRequest("drill")).ok
+        assert first.stop() == 0
+    finally:
+        first.kill()
+    second = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
+    try:
+        with CoordinatorClient(second.endpoint, SITE_NAME, timeout_s=10.0) as client:
+            status = client.request(p.StatusRequest()).data
+            assert status["estop_latched"] and status["estop_reason"] == "drill"
+            refused = client.request(p.MoveRequest(target_m=(0.0, 0.0, 3.0)))
+            assert not refused.ok and "e-stop latched" in refused.message
+            assert client.request(p.ResetRequest()).ok is False  # no truck reachable to reset ...
+            assert not client.request(p.StatusRequest()).data["estop_latched"]  # ... but the latch is cleared
+        assert second.stop() == 0
+    finally:
+        second.kill()
