@@ -11,8 +11,8 @@ lengths = true distances + length noise, prior = true height + prior noise), cal
   pole divided by 3 (1 when the reported covariance is honest); ``sigma_ok``: nees within [0.75, 1.33].
 
 Ground points: the exchange-optimal layout of each count on the candidate grid (what `rdcr calibrate
-suggest` would pick at 1 mm / 5 mm), printed first. Trials per cell: ``--trials`` (default 80: about
-2-3 minutes on a loaded 2-core machine; the RMS is then known to about +-3 %, 1 sigma).
+suggest` would pick at 1 mm / 5 mm), printed first. Trials per cell: ``--trials`` (default 60: about
+2-3 minutes on a loaded 2-core machine; the RMS is then known to about +-4 %, 1 sigma).
 
     python -m benchmarks.bench_calibration [--trials N] [--seed S]
 """
@@ -142,7 +142,7 @@ def _format(cells: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> None:
     """Run every cell and the goal cell, print the table, write the JSON record."""
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_calibration")
-    parser.add_argument("--trials", type=int, default=80)
+    parser.add_argument("--trials", type=int, default=60)
     parser.add_argument("--seed", type=int, default=2026)
     args = parser.parse_args(argv)
     robot = load_robot(EXAMPLE)
