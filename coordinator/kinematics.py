@@ -146,9 +146,13 @@ def forward_kinematics(
     worst = int(np.argmax(rms))
     if rms[worst] > tolerance_m:
         pose = f"pose {worst + 1}: " if len(lengths) > 1 else ""
-        pair = robot.keys[int(np.argmax(np.abs(residuals[worst])))]
+        # With one redundant pair every single-length error leaves the same residual pattern, so no
+        # one pair can be blamed: report each pair's residual (model distance minus measured length).
+        per_pair = ", ".join(
+            f"{key} {residual * 1e3:+.1f} mm" for key, residual in zip(robot.keys, residuals[worst], strict=True)
+        )
         raise ForwardKinematicsError(
             f"{pose}the {robot.pair_count} lengths are inconsistent: RMS residual {rms[worst] * 1e3:.1f} mm "
-            f"(tolerance {tolerance_m * 1e3:.1f} mm), largest at {pair}"
+            f"(tolerance {tolerance_m * 1e3:.1f} mm); residuals {per_pair}"
         )
     return ForwardSolution(points, rms)

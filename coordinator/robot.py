@@ -336,6 +336,9 @@ def parse_robot(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
     platform_table = _require(data, "platform", source, "")
     if not isinstance(platform_table, Mapping):
         raise InputError(f"{source}: [platform] must be a table")
+    unknown = set(platform_table) - {"mass_kg", "com_m"}
+    if unknown:
+        raise InputError(f"{source}: platform: unknown field(s) {sorted(unknown)}")
     mass = _number(_require(platform_table, "mass_kg", source, "platform"), source, "platform.mass_kg", positive=True)
     com = _vector(platform_table.get("com_m", [0.0, 0.0, 0.0]), source, "platform.com_m")
     pair_tables = _require(data, "pair", source, "")
