@@ -235,6 +235,10 @@ class Coordinator:
                 continue
             if view.presence is None:
                 problems.append(f"truck {truck}: no Presence heartbeat yet (its winch limits are unknown)")
+            elif view.presence.robot_hash != self.robot_hash:
+                problems.append(f"truck {truck} has not confirmed robot model {self.robot_hash[:12]} (it reports "
+                                f"{view.presence.robot_hash[:12] or 'none'}; a truck that never does may hold "
+                                "another site key)")
             if view.clock_uncertainty_s is None:
                 problems.append(f"truck {truck}: clock not synchronised yet")
             elif view.clock_uncertainty_s > self.config.max_clock_uncertainty_s:

@@ -1,0 +1,184 @@
+"""The coordinator process driving test-only truck peers (separate Zenoh sessions, skewed clocks).
+
+Checks the move orchestration on the wire: signed chunks in each truck's clock, authority before t0,
+streaming ahead of authority, and the pull-in on an operator stop, a lost truck and an e-stop.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import pytest
+from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer, wait_for
+
+from coordinator.audit import read_audit_log
+from coordinator.cli.fleet import CoordinatorClient
+from coordinator.robot import load_robot
+from coordinator.zenoh_session import free_tcp_endpoint
+from firmware_host import protocol as p
+from firmware_host.keys import generate_key_file
+from firmware_host.timescale import ramp_extent_s
+
+START_M = (0.0, 0.0, 3.0)
+OFFSETS_S = {"t1": 1000.0, "t2": -50.0, "t3": 0.0}
+SAME_INSTANT_S = 1e-3  # the coordinator's clock estimate is good to 1 ms
+
+
+class Rig:
+    """A coordinator process, a client and one peer per truck."""
+
+    def __init__(self, tmp_path: Path, *, homed: bool = True) -> None:
+        self.keyring = generate_key_file(tmp_path / "keys.toml", "k1")
+        self.robot = load_robot(ROBOT_FILE)
+        self.service = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
+        self.client = CoordinatorClient(self.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester")
+        self.peers = {name: TruckPeer(self.service.endpoint, name, self.robot, START_M, self.keyring,
+                                      offset_s=offset, homed=homed)
+                      for name, offset in OFFSETS_S.items()}
+
+    def status(self) -> dict:
+        reply = self.client.request(p.StatusRequest())
+        assert reply.ok
+        return reply.data
+
+    def wait_ready(self) -> dict:
+        return wait_for(lambda: (status := self.status())["ready"] and status, 20.0, "the fleet to be ready")
+
+    def start_move(self, target_m: tuple[float, float, float] = (1.0, 0.0, 3.0)) -> p.OperatorReply:
+        reply = self.client.request(p.MoveRequest(target_m=target_m))
+        assert reply.ok, reply.message
+        for peer in self.peers.values():
+            wait_for(lambda peer=peer: len(peer.commands(p.Authority)) >= 3, 10.0, f"authority on {peer.truck}")
+        return reply
+
+    def close(self) -> None:
+        for peer in self.peers.values():
+            peer.close()
+        self.client.close()
+        self.service.kill()
+
+
+@pytest.fixture
+def rig(tmp_path: Path):
+    setup = Rig(tmp_path)
+    try:
+        yield setup
+    finally:
+        setup.close()
+
+
+def coordinator_instant(peer: TruckPeer, truck_time_s: float) -> float:
+    """A truck-clock time as coordinator-clock time, with the true offset (the test can read both clocks)."""
+    return truck_time_s - peer.offset_now_s()
+
+
+def pulled_in(peer: TruckPeer) -> p.Authority | None:
+    """The first authority that moved T_a earlier than the one before it, or None."""
+    grants = [received.body for received in peer.commands(p.Authority)]
+    return next((later for earlier, later in itertools.pairwise(grants) if later.until_s < earlier.until_s),
+                None)
+
+
+@pytest.mark.timeout(90)
+def test_move_streams_signed_chunks_in_truck_clocks_and_stop_pulls_in(rig: Rig):
+    status = rig.wait_ready()
+    for truck in status["trucks"]:
+        assert truck["model_ok"]
+        true_offset = rig.peers[truck["name"]].offset_now_s()
+        assert abs(truck["clock_offset_s"] - true_offset) < SAME_INSTANT_S, truck["name"]
+    assert status["estimate"]["position_m"] == pytest.approx(START_M, abs=1e-6)
+
+    outside = rig.client.request(p.MoveRequest(target_m=(0.0, 0.0, 20.0)))
+    assert not outside.ok and outside.code == "refused_path"
+    assert "target refused" in outside.message and "above the limit" in outside.message
+
+    reply = rig.start_move()
+    robot_hash = rig.robot.model_hash()
+    starts = {}
+    for name, peer in rig.peers.items():
+        assert peer.verifier.rejected == 0, peer.verifier.counts  # every command signed, fresh, in order
+        kinds = [type(received.body) for received in peer.received]
+        assert kinds[kinds.index(p.TrajectoryChunk) - 1] is p.SetModel  # the model again right before the move
+        chunks = [received.body for received in peer.commands(p.TrajectoryChunk)]
+        assert [chunk.index for chunk in chunks] == list(range(len(chunks)))
+        assert {chunk.move_id for chunk in chunks} == {reply.move_id}
+        assert {chunk.robot_hash for chunk in chunks} == {robot_hash} and {c.winch for c in chunks} == {"w1"}
+        for before, after in itertools.pairwise(chunks):
+            assert after.t0_s - before.end_s == pytest.approx(before.step_s, rel=1e-3)
+        first_authority = peer.commands(p.Authority)[0]
+        first_chunk = peer.commands(p.TrajectoryChunk)[0]
+        assert first_chunk.time_s <= first_authority.time_s < first_chunk.body.t0_s  # authority precedes t0
+        assert first_authority.body.until_s > first_chunk.body.t0_s
+        starts[name] = coordinator_instant(peer, first_chunk.body.t0_s)
+        # Every grant is covered by samples streamed before it, ramp included.
+        for index, received in enumerate(peer.received):
+            if isinstance(received.body, p.Authority):
+                streamed = [r.body.end_s for r in peer.received[:index] if isinstance(r.body, p.TrajectoryChunk)]
+                assert max(streamed) >= received.body.until_s + ramp_extent_s(received.body.ramp_s)
+    # One t0 for every truck, whatever its clock offset (1000 s apart).
+    assert max(starts.values()) - min(starts.values()) < SAME_INSTANT_S
+    ramps = {received.body.ramp_s for peer in rig.peers.values() for received in peer.commands(p.Authority)}
+    assert ramps == {reply.data["ramp_s"]}
+
+    stop = rig.client.request(p.StopRequest(reason="test"))
+    assert stop.ok and "stopping on its path" in stop.message
+    instants = {}
+    for name, peer in rig.peers.items():
+        grant = wait_for(lambda peer=peer: pulled_in(peer), 5.0, f"pull-in on {name}")
+        arrival = next(r.time_s for r in peer.commands(p.Authority) if r.body is grant)
+        assert -0.01 < grant.until_s - arrival <= 0.05 + 1e-3
+        instants[name] = coordinator_instant(peer, grant.until_s)
+    assert max(instants.values()) - min(instants.values()) < SAME_INSTANT_S  # every truck ramps from one instant
+
+    move = wait_for(lambda: (m := rig.status()["move"])["state"] == "stopped" and m, 10.0, "the move to stop")
+    assert move["move_id"] == reply.move_id and move["reason"] == "operator stop: test"
+    last = {name: peer.commands(p.Authority)[-1].body.until_s for name, peer in rig.peers.items()}
+    assert all(pulled_in(peer).until_s == last[name] for name, peer in rig.peers.items())  # never extended again
+
+    entries = read_audit_log(rig.service.audit_log)
+    assert [(e["request"]["type"], e["accepted"]) for e in entries] == [("move", False), ("move", True),
+                                                                        ("stop_request", True)]
+    assert entries[1]["move_id"] == reply.move_id and entries[1]["requester"] == "tester"
+
+
+@pytest.mark.timeout(90)
+def test_lost_truck_pulls_authority_in_for_the_others(rig: Rig):
+    rig.wait_ready()
+    reply = rig.start_move()
+    rig.peers["t3"].close()  # the agent's session closes: its liveliness token vanishes
+    for name in ("t1", "t2"):
+        wait_for(lambda name=name: pulled_in(rig.peers[name]), 5.0, f"pull-in on {name}")
+    move = rig.status()["move"]
+    assert move["move_id"] == reply.move_id and move["state"] in ("stopping", "stopped")
+    assert "truck t3" in move["reason"]
+    refused = rig.client.request(p.MoveRequest(target_m=(0.0, 0.0, 3.0)))
+    assert not refused.ok and "truck t3 not present" in refused.message
+
+
+@pytest.mark.timeout(90)
+def test_snag_estop_and_reset(rig: Rig):
+    rig.wait_ready()
+    rig.peers["t2"].tension_scale["w1"] = 2.0  # t2's cable caught on something: twice the model's tension
+    status = wait_for(lambda: (s := rig.status())["faults"] and s, 5.0, "the snag to show")
+    assert any("pair t2/w1" in fault and "snagged" in fault for fault in status["faults"])
+    refused = rig.client.request(p.MoveRequest(target_m=(1.0, 0.0, 3.0)))
+    assert not refused.ok and "pair t2/w1" in refused.message
+    rig.peers["t2"].tension_scale.clear()
+    rig.wait_ready()
+
+    rig.start_move()
+    estop = rig.client.request(p.EStopRequest(reason="drill"))
+    assert estop.ok and "e-stop latched" in estop.message
+    for name, peer in rig.peers.items():
+        wait_for(lambda peer=peer: peer.commands(p.EStop), 5.0, f"EStop on {name}")
+        assert pulled_in(peer) is not None
+    refused = rig.client.request(p.MoveRequest(target_m=(0.0, 0.0, 3.0)))
+    assert not refused.ok and "e-stop latched" in refused.message
+    wait_for(lambda: rig.status()["move"]["state"] == "stopped", 10.0, "the move to stop")
+
+    reset = rig.client.request(p.ResetRequest())
+    assert reset.ok and "e-stop latch cleared" in reset.message
+    for name, peer in rig.peers.items():
+        wait_for(lambda peer=peer: peer.commands(p.Reset), 5.0, f"Reset on {name}")
+    assert not rig.status()["estop_latched"]
