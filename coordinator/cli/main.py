@@ -26,6 +26,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "coordinator.cli.calibrate",
     "coordinator.cli.workspace",
     "coordinator.cli.fleet",
+    "coordinator.cli.winch",
 )
 
 
