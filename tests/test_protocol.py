@@ -7,6 +7,8 @@ import math
 
 import msgspec
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_host import protocol as p
 from firmware_host.keys import KeyFileError, Keyring, generate_key_file, load_keyring
@@ -362,3 +364,42 @@ def test_key_file_readable_by_others_warns(tmp_path, caplog):
     with caplog.at_level(logging.WARNING, logger="firmware_host.keys"):
         load_keyring(path)
     assert "chmod 600" in caplog.text
+
+
+def test_documented_signing_vector_matches():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
+    block = text.split("```test-vector\n", 1)[1].split("```", 1)[0]
+    vector = dict(line.split(" = ", 1) for line in block.strip().splitlines())
+    key, key_expr, key_id = bytes.fromhex(vector["key_hex"]), vector["key_expr"], vector["key_id"]
+    header, body = bytes.fromhex(vector["header_hex"]), bytes.fromhex(vector["body_hex"])
+    assert p.compute_mac(key, key_expr, key_id, header, body).hex() == vector["mac_hex"]
+    envelope = bytes.fromhex(vector["envelope_hex"])
+    verifier = p.CommandVerifier(Keyring({key_id: key}, key_id), clock=ManualClock(1234.5))
+    verdict = verifier.verify(envelope, key_expr)
+    assert verdict.accepted, verdict
+    assert verdict.message.body == p.Authority(move_id="m-0001", until_s=1236.0, ramp_s=1.5)
+    outbox = p.Outbox("coordinator", keyring=Keyring({key_id: key}, key_id), clock=lambda: 1234.5, epoch=4242)
+    assert outbox.pack(key_expr, verdict.message.body) == envelope
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_no_corruption_of_a_signed_command_is_accepted(data):
+    rig = Rig()
+    payload = rig.send(chunk())
+    index = data.draw(st.integers(0, len(payload) - 1))
+    mask = data.draw(st.integers(1, 255))
+    corrupted = bytearray(payload)
+    corrupted[index] ^= mask
+    verdict = rig.verifier.verify(bytes(corrupted), KEY)
+    assert not verdict.accepted
+    assert verdict.reason in {p.Reason.MALFORMED, p.Reason.BAD_MAC, p.Reason.UNSIGNED, p.Reason.UNKNOWN_KEY}
+
+
+@settings(max_examples=100, deadline=None)
+@given(junk=st.binary(max_size=400))
+def test_arbitrary_bytes_never_raise(junk):
+    verdict = Rig().verifier.verify(junk, KEY)
+    assert not verdict.accepted and verdict.reason == p.Reason.MALFORMED
