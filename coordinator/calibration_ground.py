@@ -142,6 +142,11 @@ class GroundProblem:
             rows += [self.length_rows + 3 * int(where[0]) + axis for axis in range(3)]
         return np.array(rows)
 
+    def prior_rows_of(self, pair_index: int) -> np.ndarray:
+        """Row indices of one pole's prior."""
+        base = self.length_rows + 3 * len(self.surveyed)
+        return np.array([base + r for r, row in enumerate(self.prior_rows) if row[0] == pair_index])
+
     def theta(self, virtual_m: np.ndarray, ground_m: np.ndarray) -> np.ndarray:
         """The parameter vector of virtual pulleys (n, 3) and ground points (m, 3)."""
         return np.concatenate([np.asarray(virtual_m, dtype=float).ravel(), np.asarray(ground_m, dtype=float).ravel()])
@@ -314,20 +319,23 @@ def _solve(problem: GroundProblem, start: np.ndarray) -> np.ndarray:
         problem.residuals, start, jac=problem.jacobian, method=method, xtol=1e-14, ftol=1e-14, gtol=1e-14,
         max_nfev=200,
     )
+    if not solution.success or not np.all(np.isfinite(solution.x)):
+        raise CalibrationRefusal(f"the least-squares fit did not converge ({solution.message}): check the data")
     return solution.x
 
 
-def _point_tests(problem: GroundProblem, theta: np.ndarray, dof: int) -> list[tuple[float, float, bool]]:
-    """Per point: (chi-square drop when its block is deleted, threshold, outlier?)."""
-    if dof <= 0:
-        return [(math.nan, math.nan, False)] * problem.m
+def _deletion_tests(
+    problem: GroundProblem, theta: np.ndarray, blocks: list[np.ndarray], dof: int
+) -> list[tuple[float, float, bool]]:
+    """Per block of rows: (chi-square drop when the block is deleted, threshold, outlier?)."""
+    if dof <= 0 or not blocks:
+        return [(math.nan, math.nan, False)] * len(blocks)
     jac = problem.jacobian(theta)
     residuals = problem.residuals(theta)
     hat = jac @ np.linalg.pinv(jac.T @ jac) @ jac.T
-    alpha = OUTLIER_FALSE_ALARM / problem.m
+    alpha = OUTLIER_FALSE_ALARM / len(blocks)
     results = []
-    for k in range(problem.m):
-        rows = problem.point_rows(k)
+    for rows in blocks:
         block = np.eye(len(rows)) - hat[np.ix_(rows, rows)]
         eigenvalues, eigenvectors = np.linalg.eigh(block)
         keep = eigenvalues > 1e-8
@@ -340,6 +348,25 @@ def _point_tests(problem: GroundProblem, theta: np.ndarray, dof: int) -> list[tu
         threshold = float(chi2.ppf(1.0 - alpha, rank))
         results.append((statistic, threshold, statistic > threshold))
     return results
+
+
+def _prior_warnings(
+    problem: GroundProblem, virtual_m: np.ndarray, tests: list[tuple[float, float, bool]], poles: list[int]
+) -> list[str]:
+    warnings = []
+    for (statistic, threshold, flagged), i in zip(tests, poles, strict=True):
+        if not flagged:
+            continue
+        rows = [(axis, mean, sigma) for j, axis, mean, sigma in problem.prior_rows if j == i]
+        offsets = ", ".join(
+            f"{'xyz'[axis]} {(virtual_m[i, axis] - mean) * 1e3:+.0f} mm ({(virtual_m[i, axis] - mean) / sigma:+.1f} "
+            "sigma)" for axis, mean, sigma in rows
+        )
+        warnings.append(
+            f"the pole prior of {problem.robot.keys[i]} disagrees with the measurements (deletion test "
+            f"{statistic:.1f} > {threshold:.1f}; fitted minus prior: {offsets}): check its base and extension"
+        )
+    return warnings
 
 
 def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bool = True) -> GroundCalibration:
@@ -405,7 +432,11 @@ def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bo
         )
         for i, key in enumerate(robot.keys)
     )
-    tests = _point_tests(problem, theta, dof)
+    point_blocks = [problem.point_rows(k) for k in range(problem.m)]
+    prior_poles = sorted({i for i, *_ in problem.prior_rows})
+    prior_blocks = [problem.prior_rows_of(i) for i in prior_poles]
+    all_tests = _deletion_tests(problem, theta, point_blocks + prior_blocks, dof)
+    tests = all_tests[: problem.m]
     distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2)
     point_results = []
     survey_index = {int(k): s for s, k in enumerate(problem.surveyed)}
@@ -413,6 +444,7 @@ def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bo
         adjustment = ground[k] - problem.survey_m[survey_index[k]] if k in survey_index else None
         residual = {key: float(distance[k, i] - problem.lengths_m[k, i]) for i, key in enumerate(robot.keys)}
         point_results.append(PointResidual(point.name, point.surveyed, residual, adjustment, ground[k], *tests[k]))
+    warnings += _prior_warnings(problem, virtual, all_tests[problem.m :], prior_poles)
     outliers = sorted((p for p in point_results if p.outlier), key=lambda p: -p.test_statistic / p.test_threshold)
     if outliers:
         worst = outliers[0]

@@ -44,7 +44,7 @@ def test_three_points_is_the_papers_three_spheres_exact(paper_robot: Robot) -> N
     assert all(np.all(np.isfinite(pole.bound_sigma_m)) for pole in result.poles)
 
 
-@pytest.mark.parametrize("count", [4, 6])
+@pytest.mark.parametrize("count", [3, 4, 6])
 def test_least_squares_exact_with_priors_on_noise_free_data(paper_robot: Robot, count: int) -> None:
     truth = true_virtual(paper_robot)
     robot = _with_priors(paper_robot, _pole_tops(paper_robot, truth))
@@ -201,3 +201,14 @@ def test_suggestions_are_reachable_and_shrink_the_worst_bound(paper_robot: Robot
     with pytest.raises(InputError, match="no candidate"):
         suggest_ground_points(paper_robot, None, candidates_m=candidate_points(
             paper_robot, region_m=np.array([[100.0, 100.0], [110.0, 100.0], [100.0, 110.0]])))
+
+
+def test_a_wrong_pole_prior_is_named(paper_robot: Robot) -> None:
+    truth = true_virtual(paper_robot)
+    tops = _pole_tops(paper_robot, truth)
+    tops[1, 2] += 0.25  # the crew read 10.25 m off the pole's sensor for t2
+    robot = _with_priors(paper_robot, tops, base_sigma_m=0.01)
+    result = calibrate_ground(robot, synthetic(paper_robot, PAPER_POINTS_M))
+    message = next(w for w in result.warnings if "pole prior" in w)
+    assert "t2/w1" in message and "z -" in message
+    assert not any("t1/w1" in w and "pole prior" in w for w in result.warnings)
