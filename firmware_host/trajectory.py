@@ -11,9 +11,8 @@ Between two samples (t_k, L_k, R_k) and (t_k+1, L_k+1, R_k+1), h = t_k+1 - t_k a
 and L'(t) its derivative: C1 (lengths and rates match every sample), error O(h^4) in length.
 Successive chunks may have slightly different steps (the coordinator maps each to the truck's clock
 with its latest drift estimate); a chunk must start after the previous one's last sample and within
-``max_gap_steps`` steps of it. ``TrajectorySource`` plays it within a movement authority, applying the
-stop ramp of ``firmware_host.timescale`` once the authority lapses: a setpoint source
-(``firmware_host.setpoints``) for the executor. Pure Python and numpy, no coordinator imports.
+``max_gap_steps`` steps of it. ``firmware_host.playback`` plays it within a movement authority (the
+fleet's setpoint source). Pure Python, no coordinator imports.
 """
 
 from __future__ import annotations
@@ -22,7 +21,6 @@ import bisect
 import math
 from collections.abc import Sequence
 
-from firmware_host.protocol import TrajectoryChunk
 from firmware_host.setpoints import Setpoint
 
 DEFAULT_MAX_GAP_STEPS = 2.0
@@ -33,17 +31,10 @@ class TrajectoryError(ValueError):
 
 
 class HermiteTrajectory:
-    """The samples of one winch's move received so far; ``sample(t_s) -> Setpoint | None``.
+    """The samples of one winch's move received so far; ``sample(t_s) -> Setpoint | None``."""
 
-    Given ``winch`` and ``robot_hash`` (the model the truck was told to run), ``add_chunk`` also refuses
-    chunks of another winch, move or model, and chunks out of index order.
-    """
-
-    def __init__(self, move_id: str = "", max_gap_steps: float = DEFAULT_MAX_GAP_STEPS, *,
-                 winch: str | None = None, robot_hash: str | None = None) -> None:
+    def __init__(self, move_id: str = "", max_gap_steps: float = DEFAULT_MAX_GAP_STEPS) -> None:
         self.move_id = move_id
-        self.winch = winch
-        self.robot_hash = robot_hash
         self.max_gap_steps = max_gap_steps
         self.final = False
         self.chunks = 0
@@ -63,21 +54,6 @@ class HermiteTrajectory:
 
     def __len__(self) -> int:
         return len(self._times)
-
-    def add_chunk(self, chunk: TrajectoryChunk) -> None:
-        """Append a received chunk after checking its move, winch, model and index; TrajectoryError if not."""
-        if chunk.move_id != self.move_id:
-            raise TrajectoryError(f"chunk of move {chunk.move_id!r} given to move {self.move_id!r}")
-        if self.winch is not None and chunk.winch != self.winch:
-            raise TrajectoryError(f"move {self.move_id!r}: chunk for winch {chunk.winch!r}, expected {self.winch!r}")
-        if self.robot_hash is not None and chunk.robot_hash != self.robot_hash:
-            raise TrajectoryError(
-                f"move {self.move_id!r}: computed from robot model {chunk.robot_hash[:12]}..., but this truck runs "
-                f"model {self.robot_hash[:12]}...: refused"
-            )
-        if chunk.index != self.chunks:
-            raise TrajectoryError(f"move {self.move_id!r}: chunk {chunk.index} received, expected chunk {self.chunks}")
-        self.add(chunk.t0_s, chunk.step_s, chunk.lengths_m, chunk.rates_mps, chunk.final)
 
     def add(
         self, t0_s: float, step_s: float, lengths_m: Sequence[float], rates_mps: Sequence[float], final: bool = False

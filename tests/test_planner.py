@@ -203,9 +203,9 @@ def test_four_pair_robot(square_robot):
 
 
 def chunked_trajectory(plan: CablePlan, key: str, start_s: float, to_truck_s, per_chunk: int) -> HermiteTrajectory:
-    trajectory = HermiteTrajectory("m1", winch=key.split("/")[1], robot_hash=plan.robot_hash)
+    trajectory = HermiteTrajectory("m1")
     for chunk in plan_chunks(plan, key, "m1", start_s, to_truck_s=to_truck_s, samples_per_chunk=per_chunk):
-        trajectory.add_chunk(chunk)
+        trajectory.add(chunk.t0_s, chunk.step_s, chunk.lengths_m, chunk.rates_mps, chunk.final)
     return trajectory
 
 
@@ -334,17 +334,3 @@ def test_hermite_rejects_chunks_that_do_not_continue():
     with pytest.raises(TrajectoryError, match="after the final"):
         trajectory.add(0.04, 0.01, [1.0], [1.0])
 
-
-def test_truck_refuses_chunks_of_another_model_winch_move_or_order(paper_robot, square_robot):
-    plan = plan_move(paper_robot, START, [1.0, 0.0, 2.5], CONFIG)
-    chunks = plan_chunks(plan, "t1/w1", "m1", 0.0, samples_per_chunk=20)
-    cases = [
-        (HermiteTrajectory("m1", winch="w1", robot_hash=square_robot.model_hash()), chunks[0], "robot model"),
-        (HermiteTrajectory("m1", winch="w2", robot_hash=plan.robot_hash), chunks[0], "winch 'w1'"),
-        (HermiteTrajectory("m2", winch="w1", robot_hash=plan.robot_hash), chunks[0], "move 'm1'"),
-        (HermiteTrajectory("m1", winch="w1", robot_hash=plan.robot_hash), chunks[1], "expected chunk 0"),
-    ]
-    for trajectory, chunk, message in cases:
-        with pytest.raises(TrajectoryError, match=message):
-            trajectory.add_chunk(chunk)
-        assert len(trajectory) == 0
