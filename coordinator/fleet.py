@@ -34,7 +34,7 @@ from firmware_host.keys import Keyring
 log = logging.getLogger(__name__)
 
 DEFAULT_STALE_PERIODS = 3.0
-DEFAULT_TELEMETRY_MAX_AGE_S = 0.25
+DEFAULT_TELEMETRY_MAX_AGE_S = 0.4  # 10 periods of the agents' 25 Hz telemetry
 SENDER = "coordinator"
 
 

@@ -144,7 +144,7 @@ class Coordinator:
         self.request_key = p.coordinator_request_key(site.name)
         self.fleet = FleetLink(session, site.name, site.truck_names, keyring, self.robot_hash,
                                config=self.config.fleet, clock=clock, on_truck_lost=self._on_truck_lost,
-                               on_fault=lambda record: self._stop_for(f"fault {record.describe()}"))
+                               on_fault=lambda record: self._stop_for(record.truck, f"fault {record.describe()}"))
         self.runner = MoveRunner(self.fleet, self.config.motion, clock)
         self._replies = p.Outbox(REPLY_SENDER, clock=time.time)
         self.estimator = Estimator(robot, self._pair_readings, self._publish_estimate,
@@ -274,12 +274,14 @@ class Coordinator:
         return problems
 
     # --- supervision ---------------------------------------------------------------------------
-    def _stop_for(self, reason: str) -> None:
-        if self.runner.active() is not None:
+    def _stop_for(self, truck: str, reason: str) -> None:
+        """Pull authority in at once (from a fleet callback) if the running move involves ``truck``."""
+        move = self.runner.active()
+        if move is not None and truck in move.trucks:
             self.runner.pull_in(reason)
 
     def _on_truck_lost(self, truck: str, why: str) -> None:
-        self._stop_for(f"truck {truck} lost: {why}")
+        self._stop_for(truck, f"truck {truck} lost: {why}")
 
     def _supervise(self) -> None:
         while not self._stopping.wait(self.config.supervise_period_s):

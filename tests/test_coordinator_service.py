@@ -16,10 +16,11 @@ from firmware_host import protocol as p
 from firmware_host.keys import generate_key_file
 
 
-@pytest.fixture
-def service(tmp_path: Path):
-    generate_key_file(tmp_path / "keys.toml", "k1")
-    process = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory):
+    directory = tmp_path_factory.mktemp("service")
+    generate_key_file(directory / "keys.toml", "k1")
+    process = ServiceProcess(free_tcp_endpoint(), directory / "keys.toml", directory / "state")
     try:
         yield process
     finally:
@@ -44,6 +45,7 @@ def raw_request(client: CoordinatorClient, body_bytes: bytes) -> p.OperatorReply
 
 @pytest.mark.timeout(60)
 def test_status_names_missing_trucks_and_move_is_refused(service: ServiceProcess, client: CoordinatorClient):
+    logged = len(read_audit_log(service.audit_log))
     status = client.request(p.StatusRequest())
     assert status.ok
     assert status.data["site"] == SITE_NAME and status.data["robot"] == "paper-triangle"
@@ -56,7 +58,7 @@ def test_status_names_missing_trucks_and_move_is_refused(service: ServiceProcess
         assert f"truck {truck} not present" in reply.message
     assert "no position estimate" in reply.message
 
-    entries = read_audit_log(service.audit_log)
+    entries = read_audit_log(service.audit_log)[logged:]
     assert [entry["request"]["type"] for entry in entries] == ["move"]  # status is not a command
     assert entries[0]["requester"] == "tester" and entries[0]["accepted"] is False
     assert "truck t1 not present" in entries[0]["reason"]
@@ -64,6 +66,7 @@ def test_status_names_missing_trucks_and_move_is_refused(service: ServiceProcess
 
 @pytest.mark.timeout(60)
 def test_bad_requests_get_clear_codes(service: ServiceProcess, client: CoordinatorClient):
+    logged = len(read_audit_log(service.audit_log))
     nan_move = msgspec.msgpack.encode({"type": "move", "target_m": [math.nan, 0.0, 3.0]})
     reply = raw_request(client, nan_move)
     assert not reply.ok and reply.code == "invalid_input"
@@ -82,7 +85,7 @@ def test_bad_requests_get_clear_codes(service: ServiceProcess, client: Coordinat
     assert not jog.ok and jog.code == "invalid_input" and "t9" in jog.message and "t1" in jog.message
 
     assert client.request(p.StatusRequest()).ok  # still serving
-    entries = read_audit_log(service.audit_log)
+    entries = read_audit_log(service.audit_log)[logged:]
     assert [entry["accepted"] for entry in entries] == [False, False, False, False]
     assert entries[0]["requester"] == "tester" and entries[0]["request"]["type"] == "malformed"
     assert entries[2]["requester"] == "?"  # not even a header

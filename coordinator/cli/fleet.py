@@ -219,9 +219,13 @@ def _client(args: argparse.Namespace) -> CoordinatorClient:
 
 
 def _body(build: Any, **fields: Any) -> msgspec.Struct:
-    """Build a request; a field the protocol refuses (range, NaN) is an InputError naming it."""
+    """Build a request; a field the protocol refuses (range, NaN) is an InputError naming it.
+
+    Field constraints are checked the way the coordinator will: by decoding the encoded request.
+    """
     try:
-        return build(**fields)
+        body = build(**fields)
+        return msgspec.msgpack.decode(msgspec.msgpack.encode(body), type=build)
     except (ValueError, TypeError, msgspec.ValidationError) as error:
         raise InputError(f"invalid request: {error}") from None
 
