@@ -46,11 +46,12 @@ def calibrate_from_ground(
     use_priors: bool = True,
     drop: list[str] | None = None,
     candidates_m: np.ndarray | None = None,
+    fit_length_offsets: bool = False,
 ) -> GroundCalibration:
     """Ground-point calibration, dropping the named points, with a warning when the points are badly placed."""
     if drop:
         measurements = measurements.without(drop)
-    result = calibrate_ground(robot, measurements, use_priors=use_priors)
+    result = calibrate_ground(robot, measurements, use_priors=use_priors, fit_length_offsets=fit_length_offsets)
     surveyed = np.array([p.fitted_position_m for p in result.points if p.surveyed])
     if len(surveyed) < 3:
         return result
@@ -158,6 +159,10 @@ def ground_report(result: GroundCalibration) -> dict[str, Any]:
             }
             for point in result.points
         ],
+        "length_offsets_mm": None if result.length_offsets_m is None else {
+            key: {"offset": round(value * 1e3, 3), "sigma": round(result.length_offset_sigma_m[key] * 1e3, 3)}
+            for key, value in result.length_offsets_m.items()
+        },
         "outliers": result.outliers,
         "warnings": list(result.warnings),
     }
@@ -182,6 +187,12 @@ def ground_report_text(result: GroundCalibration) -> str:
             f"    {pole.key:<10} ({x:9.4f}, {y:9.4f}, {z:8.4f}) m  +- {sx:5.1f} / {sy:5.1f} / {sz:5.1f} mm "
             f"[{bx:.1f} / {by:.1f} / {bz:.1f}]"
         )
+    if result.length_offsets_m is not None:
+        offsets = ", ".join(
+            f"{key} {value * 1e3:+.1f} +- {result.length_offset_sigma_m[key] * 1e3:.1f}"
+            for key, value in result.length_offsets_m.items()
+        )
+        lines.append(f"  length offsets (read minus true, mm): {offsets}")
     lines.append("  points: length residuals (mm), survey adjustment (mm), deletion test")
     for point in result.points:
         residuals = " ".join(f"{v * 1e3:+6.2f}" for v in point.length_residual_m.values())

@@ -77,10 +77,21 @@ def pole_top_prior(pair: Pair) -> PoleTopPrior | None:
 
 
 class GroundProblem:
-    """The whitened least-squares problem; parameters ``theta = [V (n*3), G (m*3)]``."""
+    """The whitened least-squares problem; parameters ``theta = [V (n*3), G (m*3), offsets (n, optional)]``.
 
-    def __init__(self, robot: Robot, points: list[GroundPoint], priors: list[PoleTopPrior | None]) -> None:
+    With ``fit_length_offsets`` every pair's readings carry one unknown constant offset (an encoder
+    initialised at a wrong length): read = true free length + offset.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        points: list[GroundPoint],
+        priors: list[PoleTopPrior | None],
+        fit_length_offsets: bool = False,
+    ) -> None:
         self.robot = robot
+        self.fit_length_offsets = fit_length_offsets
         self.points = points
         self.n, self.m = robot.pair_count, len(points)
         self.pole_offset_m = robot.attachments_m.mean(axis=1)  # pole top = V + offset
@@ -98,18 +109,23 @@ class GroundProblem:
         ]
         self.prior_rows = rows
         self.prior_count = len(rows)
-        self.parameter_count = 3 * (self.n + self.m)
+        self.parameter_count = 3 * (self.n + self.m) + (self.n if fit_length_offsets else 0)
         self.length_rows = self.n * self.m
         self.row_count = self.length_rows + 3 * len(self.surveyed) + len(rows)
 
     def unpack(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(V (n, 3), G (m, 3)) from the parameter vector."""
-        return theta[: 3 * self.n].reshape(self.n, 3), theta[3 * self.n :].reshape(self.m, 3)
+        end = 3 * (self.n + self.m)
+        return theta[: 3 * self.n].reshape(self.n, 3), theta[3 * self.n : end].reshape(self.m, 3)
+
+    def length_offsets_m(self, theta: np.ndarray) -> np.ndarray:
+        """(n,) fitted length offsets (zeros when not fitted)."""
+        return theta[3 * (self.n + self.m) :] if self.fit_length_offsets else np.zeros(self.n)
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
         """Whitened residuals: lengths (point-major), surveys, priors."""
         virtual, ground = self.unpack(theta)
-        distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2)
+        distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2) + self.length_offsets_m(theta)
         parts = [((distance - self.lengths_m) / self.length_sigma_m[:, None]).ravel()]
         parts.append(((ground[self.surveyed] - self.survey_m) / self.survey_sigma_m).ravel())
         parts.append(np.array([(virtual[i, axis] - mean) / sigma for i, axis, mean, sigma in self.prior_rows]))
@@ -126,6 +142,8 @@ class GroundProblem:
                 row = k * self.n + i
                 jac[row, 3 * i : 3 * i + 3] = units[k, i]
                 jac[row, 3 * (self.n + k) : 3 * (self.n + k) + 3] = -units[k, i]
+                if self.fit_length_offsets:
+                    jac[row, 3 * (self.n + self.m) + i] = 1.0 / self.length_sigma_m[k]
         for s, k in enumerate(self.surveyed):
             for axis in range(3):
                 jac[self.length_rows + 3 * s + axis, 3 * (self.n + k) + axis] = 1.0 / self.survey_sigma_m[s, axis]
@@ -147,18 +165,25 @@ class GroundProblem:
         base = self.length_rows + 3 * len(self.surveyed)
         return np.array([base + r for r, row in enumerate(self.prior_rows) if row[0] == pair_index])
 
-    def theta(self, virtual_m: np.ndarray, ground_m: np.ndarray) -> np.ndarray:
-        """The parameter vector of virtual pulleys (n, 3) and ground points (m, 3)."""
-        return np.concatenate([np.asarray(virtual_m, dtype=float).ravel(), np.asarray(ground_m, dtype=float).ravel()])
+    def theta(self, virtual_m: np.ndarray, ground_m: np.ndarray, offsets_m: np.ndarray | None = None) -> np.ndarray:
+        """The parameter vector of virtual pulleys (n, 3), ground points (m, 3) and length offsets (n,)."""
+        parts = [np.asarray(virtual_m, dtype=float).ravel(), np.asarray(ground_m, dtype=float).ravel()]
+        if self.fit_length_offsets:
+            parts.append(np.zeros(self.n) if offsets_m is None else np.asarray(offsets_m, dtype=float))
+        return np.concatenate(parts)
 
     def information(self, theta: np.ndarray) -> np.ndarray:
         """Fisher information ``J^T J`` of all parameters at theta."""
         jac = self.jacobian(theta)
         return jac.T @ jac
 
+    def covariance(self, theta: np.ndarray) -> np.ndarray:
+        """Cramer-Rao bound of all parameters at theta; CalibrationRefusal naming what is undetermined."""
+        return _checked_inverse(self.information(theta), self)
+
     def pole_top_covariance(self, theta: np.ndarray) -> np.ndarray:
         """Cramer-Rao bound (n, 3, 3) of the pole tops at theta (the V blocks of the inverse information)."""
-        covariance = _checked_inverse(self.information(theta), self)
+        covariance = self.covariance(theta)
         return np.array([covariance[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(self.n)])
 
 
@@ -171,6 +196,9 @@ def _checked_inverse(information: np.ndarray, problem: GroundProblem) -> np.ndar
         weakest = eigenvectors[:, 0] ** 2
         names = problem.robot.keys + [point.name for point in problem.points]
         share = [weakest[3 * j : 3 * j + 3].sum() for j in range(problem.n + problem.m)]
+        if problem.fit_length_offsets:
+            names += [f"{key} length offset" for key in problem.robot.keys]
+            share += weakest[3 * (problem.n + problem.m) :].tolist()
         involved = [names[j] for j in np.argsort(share)[::-1] if share[j] > 0.1]
         raise CalibrationRefusal(
             f"the data do not determine every pole top (undetermined: {', '.join(involved)}): give at least 3 "
@@ -234,6 +262,8 @@ class GroundCalibration:
     chi_square: float
     dof: int
     warnings: tuple[str, ...] = field(default=())
+    length_offsets_m: dict[str, float] | None = None  # fitted per pair (read minus true), if asked for
+    length_offset_sigma_m: dict[str, float] | None = None  # reported 1 sigma
 
     @property
     def variance_factor(self) -> float:
@@ -369,8 +399,13 @@ def _prior_warnings(
     return warnings
 
 
-def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bool = True) -> GroundCalibration:
+def calibrate_ground(
+    robot: Robot, measurements: Measurements, *, use_priors: bool = True, fit_length_offsets: bool = False
+) -> GroundCalibration:
     """Calibrate every pole top from the lengths read at ground points (and the pole priors).
+
+    ``fit_length_offsets`` also fits one constant offset per pair's readings (needs redundancy: priors,
+    or 4 pairs with unsurveyed poses).
 
     Raises InputError for measurements that do not fit the robot, CalibrationRefusal when the data
     cannot determine the pole tops. The returned robot has the calibrated pulleys (input untouched).
@@ -402,9 +437,9 @@ def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bo
             if off_line_m < 0.05 and not has_priors:
                 raise CalibrationRefusal(f"{measurements.source}: {message}: pole tops cannot be located")
             warnings.append(message)
-    problem = GroundProblem(robot, points, priors)
+    problem = GroundProblem(robot, points, priors, fit_length_offsets)
     dof = problem.row_count - problem.parameter_count
-    if len(surveyed_positions) == 3 and not has_priors and not unsurveyed:
+    if len(surveyed_positions) == 3 and not has_priors and not unsurveyed and not fit_length_offsets:
         method = "three-sphere"
         theta = problem.theta(_three_sphere(problem, (0, 1, 2)), problem.survey_m)
     else:
@@ -413,7 +448,8 @@ def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bo
     virtual, ground = problem.unpack(theta)
     residuals = problem.residuals(theta)
     chi_square = float(residuals @ residuals)
-    bound = problem.pole_top_covariance(theta)
+    covariance = problem.covariance(theta)
+    bound = np.array([covariance[3 * i : 3 * i + 3, 3 * i : 3 * i + 3] for i in range(problem.n)])
     inflation = max(1.0, chi_square / dof) if dof > 0 else 1.0
     if dof > 0 and chi_square / dof > float(chi2.ppf(0.999, dof)) / dof:
         warnings.append(
@@ -437,7 +473,8 @@ def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bo
     prior_blocks = [problem.prior_rows_of(i) for i in prior_poles]
     all_tests = _deletion_tests(problem, theta, point_blocks + prior_blocks, dof)
     tests = all_tests[: problem.m]
-    distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2)
+    offsets = problem.length_offsets_m(theta)
+    distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2) + offsets
     point_results = []
     survey_index = {int(k): s for s, k in enumerate(problem.surveyed)}
     for k, point in enumerate(points):
@@ -452,6 +489,13 @@ def calibrate_ground(robot: Robot, measurements: Measurements, *, use_priors: bo
             f"point '{worst.name}' is out of line with the others (deletion test {worst.test_statistic:.1f} > "
             f"{worst.test_threshold:.1f}): check it, or drop it (--drop {worst.name}) and calibrate again"
         )
+    offset_values = offset_sigmas = None
+    if fit_length_offsets:
+        start = 3 * (problem.n + problem.m)
+        sigma = np.sqrt(np.diag(covariance)[start:] * inflation)
+        offset_values = {key: float(v) for key, v in zip(robot.keys, offsets, strict=True)}
+        offset_sigmas = {key: float(v) for key, v in zip(robot.keys, sigma, strict=True)}
     return GroundCalibration(
-        method, robot.with_pulleys(pulleys), poles, tuple(point_results), chi_square, dof, tuple(warnings)
+        method, robot.with_pulleys(pulleys), poles, tuple(point_results), chi_square, dof, tuple(warnings),
+        offset_values, offset_sigmas,
     )

@@ -212,3 +212,26 @@ def test_a_wrong_pole_prior_is_named(paper_robot: Robot) -> None:
     message = next(w for w in result.warnings if "pole prior" in w)
     assert "t2/w1" in message and "z -" in message
     assert not any("t1/w1" in w and "pole prior" in w for w in result.warnings)
+
+
+def _offset(measurements, offsets_m: np.ndarray):
+    return dataclasses.replace(measurements, points=tuple(
+        dataclasses.replace(p, lengths_m={k: v + o for (k, v), o in zip(p.lengths_m.items(), offsets_m, strict=True)})
+        for p in measurements.points))
+
+
+def test_length_offsets_fitted_exactly_when_asked(paper_robot: Robot, square_robot: Robot) -> None:
+    truth = true_virtual(paper_robot)
+    robot = _with_priors(paper_robot, _pole_tops(paper_robot, truth))
+    offsets = np.array([0.02, -0.015, 0.01])
+    measurements = _offset(synthetic(paper_robot, PAPER_POINTS_M), offsets)
+    fitted = calibrate_ground(robot, measurements, fit_length_offsets=True)
+    assert np.allclose(list(fitted.length_offsets_m.values()), offsets, atol=1e-6)
+    assert np.abs(fitted.robot.virtual_pulleys_m - truth).max() < 1e-6
+    assert all(sigma > 0 for sigma in fitted.length_offset_sigma_m.values())
+    # Not fitted, the offsets hide in the pole tops (by more than a centimetre here).
+    plain = calibrate_ground(robot, measurements)
+    assert plain.length_offsets_m is None and np.abs(plain.robot.virtual_pulleys_m - truth).max() > 0.01
+    # Three points without priors cannot separate an offset from a pole top.
+    with pytest.raises(CalibrationRefusal, match="length offset"):
+        calibrate_ground(paper_robot, synthetic(paper_robot, PAPER_POINTS_M[:3]), fit_length_offsets=True)

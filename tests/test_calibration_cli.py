@@ -92,3 +92,11 @@ def test_align(capsys: pytest.CaptureFixture[str]) -> None:
     assert code == 0 and payload["platform_rotation_now"]["rotation_deg"] < 1e-3
     code, payload = _run(capsys, "calibrate", "align", str(ROBOT), "--heading", "t3/w1")
     assert code == 2 and "TRUCK/WINCH=DEGREES" in payload["error"]["message"]
+
+
+def test_ground_fits_length_offsets_on_request(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, payload = _run(capsys, "calibrate", "ground", str(ROBOT), str(MEASUREMENTS), "-o", str(tmp_path / "o.toml"),
+                         "--fit-length-offsets")
+    assert code == 0 and set(payload["length_offsets_mm"]) == {"t1/w1", "t2/w1", "t3/w1"}
+    # The example has no offsets: each fitted one is within 4 of its sigmas of zero.
+    assert all(abs(v["offset"]) < 4 * v["sigma"] for v in payload["length_offsets_mm"].values())

@@ -72,7 +72,8 @@ def _ground(args: argparse.Namespace) -> CommandResult:
     robot = load_robot(args.robot)
     measurements = load_measurements(args.measurements)
     output, json_path, text_path = _check_output(args.output, args.robot, args.measurements)
-    result = calibrate_from_ground(robot, measurements, use_priors=not args.no_priors, drop=args.drop or [])
+    result = calibrate_from_ground(robot, measurements, use_priors=not args.no_priors, drop=args.drop or [],
+                                   fit_length_offsets=args.fit_length_offsets)
     payload = ground_report(result)
     text = ground_report_text(result)
     if result.outliers and not args.accept_outliers:
@@ -219,6 +220,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ground.add_argument("--drop", action="append", metavar="NAME", help="leave out a point (repeatable)")
     ground.add_argument("--no-priors", action="store_true", help="ignore the pole priors of the robot file")
     ground.add_argument("--accept-outliers", action="store_true", help="write even if a point fails the test")
+    ground.add_argument("--fit-length-offsets", action="store_true",
+                        help="also fit a constant offset per pair's readings (encoder initialisation error)")
     ground.set_defaults(handler=_ground)
 
     gps = commands.add_parser("gps", help="one pole top from the GNSS receiver on it")
