@@ -76,8 +76,7 @@ def _dot(a: tuple, b: tuple) -> Any:
 def _solve3(c0: tuple, c1: tuple, c2: tuple, rhs: tuple) -> tuple:
     """Solve ``x0 c0 + x1 c1 + x2 c2 = rhs`` (Cramer: the inverse's rows are cross products / det)."""
     r0, r1, r2 = _cross(c1, c2), _cross(c2, c0), _cross(c0, c1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv_det = 1.0 / _dot(c0, r0)
+    inv_det = 1.0 / _dot(c0, r0)
     return _dot(rhs, r0) * inv_det, _dot(rhs, r1) * inv_det, _dot(rhs, r2) * inv_det
 
 
@@ -111,7 +110,6 @@ def _three_pair_blocks(robot: Robot, points: np.ndarray, wrench: Wrench) -> Iter
     Non-finite where the pose is singular (e.g. level with the pulleys).
     """
     force, moment = _applied_wrench(robot, wrench)
-    force_t, moment_t = tuple(force.tolist()), tuple(moment.tolist())
     pulleys = [tuple(b) for b in robot.virtual_pulleys_m.tolist()]
     attachments = robot.attachments_m
     centres = [tuple(c) for c in attachments.mean(axis=1).tolist()]
@@ -119,18 +117,20 @@ def _three_pair_blocks(robot: Robot, points: np.ndarray, wrench: Wrench) -> Iter
     for start in range(0, len(points), _CHUNK_POSES):
         p = np.ascontiguousarray(points[start : start + _CHUNK_POSES].T)
         # Unnormalized directions v_i = B_iv - P: solve for tau_i = T_i / |v_i|, delta_i = D_i / |v_i|.
-        v = [(b[0] - p[0], b[1] - p[1], b[2] - p[2]) for b in pulleys]
-        tau = _solve3(v[0], v[1], v[2], force_t)
-        rest = list(moment_t)
-        for tau_i, centre, v_i in zip(tau, centres, v, strict=True):
-            lever = _cross(centre, v_i)
-            for k in range(3):
-                rest[k] = rest[k] - tau_i * lever[k]
-        delta = _solve3(*(_cross(half, v_i) for half, v_i in zip(halves, v, strict=True)), tuple(rest))
-        cables = []
-        for i in range(3):
-            half_length = 0.5 * np.sqrt(_dot(v[i], v[i]))
-            cables += [(tau[i] + delta[i]) * half_length, (tau[i] - delta[i]) * half_length]
+        # Singular poses give inf/nan, which the bound checks treat as infeasible.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v = [(b[0] - p[0], b[1] - p[1], b[2] - p[2]) for b in pulleys]
+            tau = _solve3(v[0], v[1], v[2], tuple(force.tolist()))
+            rest = moment.tolist()
+            for tau_i, centre, v_i in zip(tau, centres, v, strict=True):
+                lever = _cross(centre, v_i)
+                for k in range(3):
+                    rest[k] = rest[k] - tau_i * lever[k]
+            delta = _solve3(*(_cross(half, v_i) for half, v_i in zip(halves, v, strict=True)), tuple(rest))
+            cables = []
+            for i in range(3):
+                half_length = 0.5 * np.sqrt(_dot(v[i], v[i]))
+                cables += [(tau[i] + delta[i]) * half_length, (tau[i] - delta[i]) * half_length]
         yield slice(start, start + len(p[0])), cables
 
 
