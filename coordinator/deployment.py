@@ -8,10 +8,10 @@ direction its pair's attachment side faces (the side faces its truck)::
     truck_i = centroid + offset + r_i (cos(phi_i + delta_i), sin(phi_i + delta_i))
 
 Coverage is judged on sample points of the search area at the working height, with the area
-buffered outward by ``margin_m``: a point is covered when the cables hold the end-effector there
-under gravity (and each given external wrench) with every tension inside the robot file's window
-shrunk by ``tension_margin_n``, and every cable length inside its file limits (coordinator.statics
-and coordinator.kinematics do the physics). The smallest normalised margin over the points is a
+buffered outward by ``margin_m``: a point is covered when it is in the wrench-feasible workspace
+(``coordinator.workspace.feasible_points``): the cables hold the end-effector there under gravity
+(and each given external wrench) with every tension inside the robot file's window shrunk by
+``tension_margin_n``, and every cable length inside its file limits. The smallest normalised margin over the points is a
 continuous function of the placement, which lets scipy's differential evolution minimise the truck
 polygon's perimeter subject to full coverage; a bisection on the placement's scale then tightens the
 result on the fine sample set. When no placement covers the area, a second search maximises the
@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,7 @@ from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import Pair, Robot, parse_robot, robot_to_dict
 from coordinator.site import distance_to_polygon_m, polygon_area_m2, polygon_contains, validate_polygon
 from coordinator.statics import Wrench, cable_tensions
+from coordinator.workspace import feasible_points
 
 # Lengths enter the margin per this many metres (tensions per the platform's weight).
 LENGTH_MARGIN_SCALE_M = 10.0
@@ -46,7 +48,14 @@ LIMIT_NAMES = ("slack cable (tension below minimum)", "tension above maximum", "
 _UNSOLVABLE_MARGIN = -10.0
 # Seeds on the facing rays: (factor on the least clear radius, turn in degrees); local searches run.
 SEED_RAYS = ((1.0, 0.0), (1.3, 0.0), (1.7, 0.0), (1.3, 25.0), (1.3, -25.0))
-LOCAL_SEARCHES = 2
+LOCAL_SEARCHES = 3
+# The rule of thumb's triangle turned as a whole by these angles gives more seeds (0: the paper's rule).
+SEED_TURNS_DEG = (0.0, -30.0, -15.0, 15.0, 30.0)
+# The local search's first step, as a fraction of the area's reach.
+LOCAL_STEP_FRACTION = 0.05
+# Steps in which a seed's truck is moved out of a no-park zone.
+REPAIR_STEP_M = 1.0
+REPAIR_STEP_DEG = 2.0
 # The partial-coverage search: scales tried for its start, and the margin over which a point counts half.
 PARTIAL_START_SCALES = (0.4, 0.55, 0.7, 0.85, 1.0)
 PARTIAL_SMOOTHING = 0.02
@@ -340,11 +349,16 @@ def point_margin(request: DeploymentRequest, robot: Robot, points_m: np.ndarray)
 
 
 def evaluate_coverage(request: DeploymentRequest, robot: Robot, samples: Samples) -> Coverage:
-    """Coverage of the search area by one robot (placement), on the given samples."""
+    """Coverage of the search area by one robot (placement), on the given samples.
+
+    Whether a sample is covered is ``workspace.feasible_points`` (the wrench-feasible workspace with
+    length limits); the margins only say which limit an uncovered sample fails.
+    """
+    inside = feasible_points(robot, samples.check_m, margin_n=request.tension_margin_n, wrenches=request.wrenches)
     margins = limit_margins(request, robot, samples.check_m)
     margin = margins.min(axis=1)
     area_count = len(samples.area_m)
-    covered = margin[:area_count] >= 0
+    covered = inside[:area_count]
     reasons = np.argmin(margins[:area_count][~covered], axis=1)
     counts = {LIMIT_NAMES[k]: int(np.count_nonzero(reasons == k)) for k in range(4) if np.any(reasons == k)}
     held = samples.area_m[covered]
@@ -355,7 +369,7 @@ def evaluate_coverage(request: DeploymentRequest, robot: Robot, samples: Samples
         max_length = max_tension = math.nan
     return Coverage(
         fraction=float(np.count_nonzero(covered)) / area_count,
-        covered_with_margin=bool(np.all(margin >= 0)),
+        covered_with_margin=bool(np.all(inside)),
         worst_margin=float(margin.min()),
         uncovered_m=samples.area_m[~covered, :2],
         uncovered_area_m2=float(np.count_nonzero(~covered)) * samples.cell_area_m2,
@@ -365,13 +379,18 @@ def evaluate_coverage(request: DeploymentRequest, robot: Robot, samples: Samples
     )
 
 
-def parking_clearance_m(request: DeploymentRequest, trucks_m: np.ndarray) -> float:
-    """Smallest distance of a truck from the search area and the no-park zones, less the clearance."""
+def truck_clearances_m(request: DeploymentRequest, trucks_m: np.ndarray) -> np.ndarray:
+    """(n,) each truck's distance from the search area and the no-park zones, less the clearance (>= 0: legal)."""
     trucks = np.asarray(trucks_m, dtype=float)[:, :2]
-    worst = float(np.min(signed_distance_m(request.area_m, trucks)))
+    distance = signed_distance_m(request.area_m, trucks)
     for zone in request.no_park:
-        worst = min(worst, float(np.min(signed_distance_m(zone.polygon_m, trucks))))
-    return worst - request.clearance_m
+        distance = np.minimum(distance, signed_distance_m(zone.polygon_m, trucks))
+    return distance - request.clearance_m
+
+
+def parking_clearance_m(request: DeploymentRequest, trucks_m: np.ndarray) -> float:
+    """The smallest of ``truck_clearances_m``: >= 0 when every truck parks legally."""
+    return float(np.min(truck_clearances_m(request, trucks_m)))
 
 
 # ----------------------------------------------------------------------------------------- rule of thumb
@@ -470,12 +489,34 @@ class _Evaluator:
         return (parking_clearance_m(self.request, trucks_m) >= 0
                 and float(self.margins(trucks_m, samples.check_m).min()) >= 0)
 
-    def seeds(self) -> list[np.ndarray]:
-        """Starting placements: the rule of thumb and its fitted form (3 trucks), then trucks on their rays
-        (straight or turned) at 1 to 1.7 times the least distance that parks them clear of the area.
+    def local_search(self, objective: Callable[[np.ndarray], float], start_m: np.ndarray,
+                     constraint: Callable[[np.ndarray], np.ndarray] | None, max_iterations: int) -> np.ndarray:
+        """COBYLA over the trucks' radii and turns from ``start_m``; functions take truck positions (n, 2).
+
+        The turns are searched as metres of arc at the area's reach, so one step moves a truck about
+        as far along its ray as across it. Returns the trucks found (check the constraint yourself).
         """
-        seeds = [trucks for trucks in (rule_of_thumb_trucks_m(self.request),
-                                       fitted_rule_of_thumb_trucks_m(self.request)) if trucks is not None]
+        n = self.request.pair_count
+        scale = np.concatenate([np.ones(n), np.full(n, 1.0 / self.reach_m)])
+        bounds = np.array(self.bounds()) / scale[:, None]
+        start = np.clip(self.parameters(start_m) / scale, bounds[:, 0], bounds[:, 1])
+        constraints = () if constraint is None else NonlinearConstraint(
+            lambda y: constraint(self.trucks(y * scale)), 0.0, np.inf)
+        result = minimize(lambda y: objective(self.trucks(y * scale)), start, method="COBYLA", bounds=bounds,
+                          constraints=constraints,
+                          options={"maxiter": max_iterations, "rhobeg": LOCAL_STEP_FRACTION * self.reach_m,
+                                   "tol": 1e-3})
+        return self.trucks(result.x * scale)
+
+    def seeds(self) -> list[np.ndarray]:
+        """Starting placements: for 3 trucks the rule of thumb fitted to the area, and turned as a whole;
+        then trucks on their rays (straight or turned) at 1 to 1.7 times the least clear radius.
+        """
+        seeds = [fitted_rule_of_thumb_trucks_m(self.request)]
+        if self.request.pair_count == 3:
+            seeds += [midpoint_triangle_trucks_m(self.request, self.angles + math.radians(turn))
+                      for turn in SEED_TURNS_DEG]
+        seeds = [trucks for trucks in seeds if trucks is not None]
         n = self.request.pair_count
         for factor, turn_deg in SEED_RAYS:
             angle = self.angles + math.radians(turn_deg)
@@ -483,7 +524,7 @@ class _Evaluator:
             support = np.max((self.request.area_m - self.centre) @ normals.T, axis=0)
             radius = factor * (support + self.request.margin_m + self.request.clearance_m)
             seeds.append(self.trucks(np.concatenate([radius, np.full(n, math.radians(turn_deg))])))
-        return seeds
+        return [seed for k, seed in enumerate(seeds) if not any(np.allclose(seed, other) for other in seeds[:k])]
 
 
 def _tighten(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples, steps: int = 12) -> np.ndarray | None:
@@ -495,7 +536,7 @@ def _tighten(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples, step
 
     low, high = 0.5, 1.0
     if not evaluator.feasible(trucks_m, samples):
-        for grow in (1.1, 1.25, 1.5, 2.0):
+        for grow in (1.1, 1.25, 1.5, 2.0, 3.0):
             if evaluator.feasible(scaled(grow), samples):
                 low, high = high, grow
                 break
@@ -511,31 +552,14 @@ def _tighten(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples, step
     return scaled(high)
 
 
-def _shrink_locally(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples) -> np.ndarray | None:
-    """COBYLA from a placement: the smallest perimeter with coverage and parking clearance (None if not met)."""
-    points = samples.check_m
-    n = evaluator.request.pair_count
-    # Radii in metres, turns in metres of arc at the area's reach: similar steps for both.
-    scale = np.concatenate([np.ones(n), np.full(n, 1.0 / evaluator.reach_m)])
+def _shrink_locally(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples) -> np.ndarray:
+    """From a placement: towards the smallest perimeter with coverage and parking clearance."""
 
-    def trucks(y: np.ndarray) -> np.ndarray:
-        return evaluator.trucks(y * scale)
+    def constraint(trucks: np.ndarray) -> np.ndarray:
+        return np.array([parking_clearance_m(evaluator.request, trucks),
+                         float(evaluator.margins(trucks, samples.check_m).min()) * LENGTH_MARGIN_SCALE_M])
 
-    def constraint(y: np.ndarray) -> np.ndarray:
-        placed = trucks(y)
-        return np.array([parking_clearance_m(evaluator.request, placed),
-                         float(evaluator.margins(placed, points).min()) * LENGTH_MARGIN_SCALE_M])
-
-    bounds = np.array(evaluator.bounds()) / scale[:, None]
-    result = minimize(
-        lambda y: polygon_perimeter_m(trucks(y)),
-        np.clip(evaluator.parameters(trucks_m) / scale, bounds[:, 0], bounds[:, 1]),
-        method="COBYLA",
-        bounds=bounds,
-        constraints=NonlinearConstraint(constraint, 0.0, np.inf),
-        options={"maxiter": 400, "rhobeg": 0.05 * evaluator.reach_m, "tol": 1e-3},
-    )
-    return trucks(result.x) if np.all(constraint(result.x) >= 0) else None
+    return evaluator.local_search(polygon_perimeter_m, trucks_m, constraint, max_iterations=400)
 
 
 def _scaled(trucks_m: np.ndarray, factor: float) -> np.ndarray:
@@ -552,31 +576,56 @@ def _best_partial(evaluator: _Evaluator, seeds: list[np.ndarray], samples: Sampl
             return -1.0
         return float(np.mean(evaluator.margins(trucks_m, samples.area_m) >= 0))
 
-    def smooth_fraction(x: np.ndarray) -> float:
-        margin = evaluator.margins(evaluator.trucks(x), samples.area_m)
+    def smooth_fraction(trucks_m: np.ndarray) -> float:
+        margin = evaluator.margins(trucks_m, samples.area_m)
         return -float(np.mean(0.5 * (1.0 + np.tanh(margin / PARTIAL_SMOOTHING))))
 
-    best, best_fraction = None, -1.0
+    def parking(trucks_m: np.ndarray) -> np.ndarray:
+        return np.array([parking_clearance_m(request, trucks_m)])
+
+    scored = [(fraction(candidate), k, candidate) for k, seed in enumerate(seeds)
+              for candidate in (_scaled(seed, factor) for factor in PARTIAL_START_SCALES)]
+    scored.sort(key=lambda entry: (-entry[0], entry[1]))
+    best_fraction, _, best = scored[0]
+    for _, _, start in scored[:LOCAL_SEARCHES]:
+        candidate = evaluator.local_search(smooth_fraction, start, parking, max_iterations=300)
+        if fraction(candidate) > best_fraction:
+            best, best_fraction = candidate, fraction(candidate)
+    return best
+
+
+def _legal_seeds(evaluator: _Evaluator, seeds: list[np.ndarray]) -> list[np.ndarray]:
+    """The seeds that park legally, and for each other seed its repairs: every illegal truck moved out
+    along its ray, or turned either way, in small steps until it is clear. Refusal if none can park."""
+    request = evaluator.request
+    n = request.pair_count
+    steps = {"out": (np.r_[np.ones(n), np.zeros(n)] * REPAIR_STEP_M),
+             "left": np.r_[np.zeros(n), np.ones(n)] * math.radians(REPAIR_STEP_DEG),
+             "right": -np.r_[np.zeros(n), np.ones(n)] * math.radians(REPAIR_STEP_DEG)}
+    low, high = np.array(evaluator.bounds()).T
+    legal = []
     for seed in seeds:
-        start = max((_scaled(seed, factor) for factor in PARTIAL_START_SCALES), key=fraction)
-        result = minimize(
-            smooth_fraction,
-            np.clip(evaluator.parameters(start), *np.array(evaluator.bounds()).T),
-            method="COBYLA",
-            bounds=evaluator.bounds(),
-            constraints=NonlinearConstraint(lambda x: parking_clearance_m(request, evaluator.trucks(x)), 0.0, np.inf),
-            options={"maxiter": 300, "rhobeg": 0.05 * evaluator.reach_m, "tol": 1e-3},
-        )
-        for candidate in (start, evaluator.trucks(result.x)):
-            covered = fraction(candidate)
-            if covered > best_fraction:
-                best, best_fraction = candidate, covered
-    if best is None or best_fraction < 0:
+        illegal = truck_clearances_m(request, seed) < 0
+        if not illegal.any():
+            legal.append(seed)
+            continue
+        for step in steps.values():
+            x = evaluator.parameters(seed)
+            moving = np.r_[illegal, illegal]
+            while np.any(truck_clearances_m(request, evaluator.trucks(x))[illegal] < 0):
+                x = np.where(moving, x + step, x)
+                if np.any(x < low) or np.any(x > high):
+                    break
+            else:
+                if parking_clearance_m(request, evaluator.trucks(x)) >= 0:
+                    legal.append(evaluator.trucks(x))
+    if not legal:
         raise Refusal(
             f"{request.source}: found no parking spot for every truck outside the search area and the "
-            f"no-park zones with {request.clearance_m:g} m clearance"
+            f"no-park zones with {request.clearance_m:g} m clearance (within "
+            f"{math.degrees(MAX_TURN_RAD):.0f} deg of the direction its pair faces)"
         )
-    return best
+    return legal
 
 
 def plan_deployment(request: DeploymentRequest, name: str | None = None) -> DeploymentPlan:
@@ -585,7 +634,7 @@ def plan_deployment(request: DeploymentRequest, name: str | None = None) -> Depl
     evaluator = _Evaluator(request)
     coarse = Samples.of(request, request.optimiser_samples)
     fine = Samples.of(request, request.check_samples)
-    seeds = evaluator.seeds()
+    seeds = _legal_seeds(evaluator, evaluator.seeds())
     # Rank the seeds: covering ones (tightened) by perimeter first, then the others by their worst margin.
     ranked = []
     for seed in seeds:
@@ -597,11 +646,12 @@ def plan_deployment(request: DeploymentRequest, name: str | None = None) -> Depl
     ranked.sort(key=lambda entry: entry[0])
     best: np.ndarray | None = None
     for _, origin, covers in ranked[:LOCAL_SEARCHES]:
-        shrunk = _shrink_locally(evaluator, origin, coarse)
-        shrunk = origin if shrunk is None and covers else shrunk
-        candidate = None if shrunk is None else _tighten(evaluator, shrunk, fine)
-        if candidate is not None and (best is None or polygon_perimeter_m(candidate) < polygon_perimeter_m(best)):
-            best = candidate
+        # The local search may end a hair outside its constraints: tightening on the fine samples settles it.
+        for option in (_shrink_locally(evaluator, origin, coarse), origin) if covers else (
+                _shrink_locally(evaluator, origin, coarse),):
+            candidate = _tighten(evaluator, option, fine)
+            if candidate is not None and (best is None or polygon_perimeter_m(candidate) < polygon_perimeter_m(best)):
+                best = candidate
     trucks = best if best is not None else _best_partial(evaluator, seeds, coarse)
     robot = planned_robot(request.template, trucks, request.pole_height_m, request.crossbar_length_m,
                           name or f"{request.template.name}-planned")

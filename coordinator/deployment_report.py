@@ -20,8 +20,8 @@ from coordinator.deployment import (
     Placement,
     Samples,
     crossbar_bearing_deg,
+    evaluate_coverage,
     place_robot,
-    point_margin,
     polygon_centroid_m,
     polygon_perimeter_m,
 )
@@ -53,7 +53,7 @@ def compass_point(bearing_deg: float) -> str:
 def _fraction(plan: DeploymentPlan, trucks_m: np.ndarray, heights_m: np.ndarray, samples: Samples) -> float:
     request = plan.request
     robot = place_robot(request.template, trucks_m, heights_m, request.crossbar_length_m)
-    return float(np.mean(point_margin(request, robot, samples.area_m) >= 0))
+    return evaluate_coverage(request, robot, samples).fraction
 
 
 def sensitivity(

@@ -149,9 +149,9 @@ def test_site_no_placement_can_cover_reports_best_coverage_and_what_is_left_out(
 
 @pytest.mark.timeout(60)
 def test_no_park_zone_over_the_natural_spot_moves_the_truck(paper_robot: Robot) -> None:
-    area = _midpoint_triangle_m(_paper_trucks_m(paper_robot))
-    free = plan_deployment(_request(area, paper_robot, margin_m=0.5))
-    spot = free.placement.trucks_m[2]
+    trucks = _paper_trucks_m(paper_robot)
+    area = _midpoint_triangle_m(trucks)
+    spot = 1.05 * trucks[2]  # where t3 parks without the zone (a 0.5 m margin grows the paper's triangle a little)
     zone = NoParkZone("crater", spot + np.array([[-6.0, -4.0], [6.0, -4.0], [6.0, 8.0], [-6.0, 8.0]]))
     request = _request(area, paper_robot, margin_m=0.5, no_park=(zone,))
     plan = plan_deployment(request)
