@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "coordinator.cli.geometry",
     "coordinator.cli.calibrate",
     "coordinator.cli.workspace",
+    "coordinator.cli.deploy",
     "coordinator.cli.fleet",
     "coordinator.cli.winch",
 )
