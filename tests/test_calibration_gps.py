@@ -74,14 +74,14 @@ def test_gps_calibration_end_to_end(receiver_process, tmp_path: Path, capsys: py
         "--antenna-height-m", str(ANTENNA_HEIGHT_M), "--timeout-s", "20", "-o", str(output),
     )
     assert code == 0, payload
-    assert np.abs(np.array(payload["pole_top_m"]) - true_top).max() < 0.006
+    assert np.abs(np.array(payload["pole_top_m"]) - true_top).max() < 0.01  # 15 fixes, 4 mm / 8 mm noise
     assert payload["fix"]["count"] == 15 and payload["fix"]["qualities"] == [4]
     assert payload["crossbar_misalignment_deg"] == pytest.approx(0.0, abs=1e-6)
     assert payload["reader"]["bad_checksums"] >= 1
-    assert payload["moved_mm"] == pytest.approx(np.linalg.norm(TRUE_TOP_OFFSET_M) * 1e3, abs=6)
+    assert payload["moved_mm"] == pytest.approx(np.linalg.norm(TRUE_TOP_OFFSET_M) * 1e3, abs=10)
     before, after = load_robot(ROBOT), load_robot(output)
     index = before.keys.index(PAIR)
-    assert np.abs(after.pulleys_m[index].mean(axis=0) - true_top).max() < 0.006
+    assert np.abs(after.pulleys_m[index].mean(axis=0) - true_top).max() < 0.01
     others = [i for i in range(3) if i != index]
     assert np.array_equal(after.pulleys_m[others], before.pulleys_m[others])
     assert json.loads((tmp_path / "calibrated.report.json").read_text())["pair"] == PAIR
