@@ -214,7 +214,7 @@ def test_session_endpoints_are_checked():
     assert '"enabled":false' in config.get_json("scouting/multicast").replace(" ", "")
 
 
-def test_listen_port_in_use_is_a_clear_error(link):
+def test_listen_port_in_use_is_a_clear_error():
     endpoint = free_tcp_endpoint()
     first = open_session(listen=[endpoint])
     try:
