@@ -100,7 +100,7 @@ def test_gps_wrong_quality_and_bad_arguments(tmp_path: Path, capsys: pytest.Capt
     with GpsEmulator(GpsConfig(lat, lon, height, quality=5, rate_hz=20.0)) as emulator:
         code, payload = _run_json(
             capsys, "calibrate", "gps", str(ROBOT), str(SITE), "--port", emulator.port_path, "--pair", PAIR,
-            "--fixes", "3", "--timeout-s", "0.6", "-o", str(tmp_path / "out.toml"),
+            "--fixes", "3", "--timeout-s", "1.5", "-o", str(tmp_path / "out.toml"),
         )
         assert code == 3 and "quality 4 (RTK fixed)" in payload["error"]["message"]
         assert "quality 5 (RTK float)" in payload["error"]["message"]

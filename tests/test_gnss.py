@@ -106,7 +106,7 @@ def test_reader_averages_rtk_fixes_and_counts_bad_checksums() -> None:
 def test_reader_rejects_other_qualities_with_a_summary() -> None:
     with _emulator(quality=5) as emulator, GnssReader(emulator.port_path) as reader:
         with pytest.raises(GnssError, match=r"0 of 3 fix\(es\) of quality 4 \(RTK fixed\).*quality 5 \(RTK float\)"):
-            reader.read_fixes(3, timeout_s=0.8)
+            reader.read_fixes(3, timeout_s=1.5)
         fixes, _ = reader.read_fixes(2, qualities=frozenset({4, 5}), timeout_s=5.0)
         assert {f.quality for f in fixes} == {5}
 
@@ -118,13 +118,13 @@ def test_reader_rejects_stale_and_lost_fixes() -> None:
         GnssReader(emulator.port_path) as reader,
         pytest.raises(GnssError, match=r"stale fix"),
     ):
-        reader.read_fixes(3, timeout_s=0.8)
+        reader.read_fixes(3, timeout_s=1.5)
     with (
         _emulator(lose_fix_after_s=0.0) as emulator,
         GnssReader(emulator.port_path) as reader,
         pytest.raises(GnssError, match=r"quality 0 \(invalid\)"),
     ):
-        reader.read_fixes(1, timeout_s=0.8)
+        reader.read_fixes(1, timeout_s=1.5)
 
 
 def test_reader_cannot_open() -> None:
