@@ -24,10 +24,13 @@ from coordinator.calibration_design import (
     placement_inflation,
     pole_top_sigmas_m,
 )
-from coordinator.calibration_ground import PLACEMENT_INFLATION_WARNING, GroundCalibration, calibrate_ground
+from coordinator.calibration_ground import GroundCalibration, calibrate_ground
 from coordinator.errors import InputError
 from coordinator.measurements import DEFAULT_LENGTH_SIGMA_M, DEFAULT_SURVEY_SIGMA_M, Measurements
 from coordinator.robot import Robot
+
+# Worse than this factor against well-spread points of the same count: "badly placed".
+PLACEMENT_INFLATION_WARNING = 1.5
 
 
 def _design_sigmas(measurements: Measurements | None) -> tuple[float, np.ndarray]:

@@ -34,8 +34,6 @@ from coordinator.robot import Pair, Robot
 OUTLIER_FALSE_ALARM = 1e-3
 # Surveyed points whose off-line spread is below this fraction of their extent are "nearly collinear".
 COLLINEAR_RATIO = 0.1
-# Worse than this factor against well-spread points of the same count: "badly placed".
-PLACEMENT_INFLATION_WARNING = 1.5
 # Spheres of the three-point method may miss by this much (noise) before the lengths are refused.
 THREE_SPHERE_MISS_TOLERANCE_M = 0.05
 # Information matrices whose condition number exceeds this leave some coordinate undetermined.
@@ -108,7 +106,6 @@ class GroundProblem:
             if math.isfinite(prior.sigma_m[axis])
         ]
         self.prior_rows = rows
-        self.prior_count = len(rows)
         self.parameter_count = 3 * (self.n + self.m) + (self.n if fit_length_offsets else 0)
         self.length_rows = self.n * self.m
         self.row_count = self.length_rows + 3 * len(self.surveyed) + len(rows)
