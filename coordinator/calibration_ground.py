@@ -12,7 +12,8 @@ Otherwise the weighted least-squares (maximum-likelihood) fit of everything at o
 the Cramer-Rao bound of the data at the estimate; the reported sigma is the bound scaled up by the
 a-posteriori variance factor when the residuals say the stated sigmas were optimistic. Unsurveyed
 poses (no ``position_m``) join with their position free: with 4 pairs each adds one redundant length
-(self-calibration). Each point's residual block gets a deletion test (outliers are named, not dropped).
+(self-calibration). Optionally each pair's readings carry one fitted constant offset. Each point's and
+each pole prior's residual block gets a deletion test (outliers are named, not dropped).
 """
 
 from __future__ import annotations
