@@ -34,7 +34,7 @@ import numpy as np
 from coordinator.errors import Refusal
 from coordinator.fleet import FleetLink
 from coordinator.planner import CablePlan, plan_chunks
-from firmware_host.protocol import Authority, SetModel, Stop, TrajectoryChunk
+from firmware_host.protocol import Authority, Jog, SetModel, Stop, TrajectoryChunk
 from firmware_host.timescale import latest_authority_s, ramp_extent_s
 
 log = logging.getLogger(__name__)
@@ -280,3 +280,67 @@ class MoveRunner:
 
     def _end(self, move: Move, state: str, reason: str, now_s: float) -> None:
         move.state, move.reason, move.ended_s = state, reason, now_s
+
+
+@dataclass
+class _Jog:
+    rate_mps: float
+    end_s: float  # coordinator clock
+    sent_s: float
+
+
+class JogLeases:
+    """Operator jogs kept alive for their duration: a truck's jog is a dead-man lease (a few tenths of a
+    second) that stops the winch unless refreshed, so each jog is re-sent every ``refresh_s`` with
+    ``until_s`` = its end (truck clock) until then. If the coordinator dies, the trucks' leases stop the jog.
+    """
+
+    def __init__(self, fleet: FleetLink, refresh_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
+        self.fleet = fleet
+        self.refresh_s = refresh_s
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._jogs: dict[tuple[str, str], _Jog] = {}
+
+    def start(self, truck: str, winch: str, rate_mps: float, duration_s: float) -> None:
+        """Send the first Jog now and keep it alive for ``duration_s`` (RuntimeError if the clock is unknown)."""
+        with self._lock:
+            now = self.clock()
+            jog = _Jog(rate_mps, now + duration_s, now)
+            self.fleet.send(truck, Jog(winch, rate_mps, self.fleet.to_truck_s(truck, jog.end_s)))
+            self._jogs[(truck, winch)] = jog
+
+    def tick(self) -> None:
+        """Re-send the jogs that are due; forget ended ones and those whose truck cannot be reached."""
+        with self._lock:
+            now = self.clock()
+            for (truck, winch), jog in list(self._jogs.items()):
+                if now >= jog.end_s:
+                    del self._jogs[(truck, winch)]
+                elif now - jog.sent_s >= self.refresh_s:
+                    try:
+                        self.fleet.send(truck, Jog(winch, jog.rate_mps, self.fleet.to_truck_s(truck, jog.end_s)))
+                        jog.sent_s = now
+                    except (RuntimeError, KeyError) as error:
+                        log.warning("jog %s/%s dropped: %s", truck, winch, error)
+                        del self._jogs[(truck, winch)]
+
+    def stop_all(self) -> list[str]:
+        """End every jog now (a zero-rate Jog ending at once); the ``TRUCK/WINCH`` stopped."""
+        with self._lock:
+            stopped = []
+            for (truck, winch) in list(self._jogs):
+                try:
+                    self.fleet.send(truck, Jog(winch, 0.0, self.fleet.to_truck_s(truck, self.clock())))
+                except (RuntimeError, KeyError) as error:
+                    log.warning("jog stop %s/%s not sent: %s", truck, winch, error)
+                stopped.append(f"{truck}/{winch}")
+            self._jogs.clear()
+            return stopped
+
+    def active(self) -> list[dict[str, object]]:
+        """The running jogs, for status."""
+        with self._lock:
+            now = self.clock()
+            return [{"pair": f"{truck}/{winch}", "rate_mps": jog.rate_mps, "left_s": jog.end_s - now}
+                    for (truck, winch), jog in self._jogs.items()]

@@ -45,7 +45,7 @@ from coordinator.audit import AuditLog
 from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.estimator import Estimator, EstimatorConfig, PairReading
 from coordinator.fleet import FleetConfig, FleetLink
-from coordinator.motion import MotionConfig, MoveRunner
+from coordinator.motion import JogLeases, MotionConfig, MoveRunner
 from coordinator.planner import MotionLimits, PlannerConfig, plan_path
 from coordinator.robot import Robot, load_robot
 from coordinator.site import Site, load_site
@@ -146,6 +146,7 @@ class Coordinator:
                                config=self.config.fleet, clock=clock, on_truck_lost=self._on_truck_lost,
                                on_fault=lambda record: self._stop_for(record.truck, f"fault {record.describe()}"))
         self.runner = MoveRunner(self.fleet, self.config.motion, clock)
+        self.jogs = JogLeases(self.fleet, clock=clock)
         self._replies = p.Outbox(REPLY_SENDER, clock=time.time)
         self.estimator = Estimator(robot, self._pair_readings, self._publish_estimate,
                                    config=self.config.estimator, clock=clock)
@@ -263,6 +264,7 @@ class Coordinator:
         move = self.runner.active()
         if move is not None:
             problems.append(f"move {move.move_id} is still {move.state}; stop it first")
+        problems.extend(f"jog of {jog['pair']} running" for jog in self.jogs.active())
         problems.extend(self._fleet_problems())
         views = {view.name: view for view in self.fleet.views()}
         for pair in self.robot.pairs:
@@ -286,6 +288,7 @@ class Coordinator:
     def _supervise(self) -> None:
         while not self._stopping.wait(self.config.supervise_period_s):
             try:
+                self.jogs.tick()
                 move = self.runner.active()
                 if move is None:
                     continue
@@ -361,7 +364,8 @@ class Coordinator:
             return self._move(body.waypoints_m, body)
         if isinstance(body, p.StopRequest):
             text = self.runner.pull_in(f"operator stop{': ' + body.reason if body.reason else ''}")
-            return p.OperatorReply(ok=True, message=text)
+            jogs = self.jogs.stop_all()
+            return p.OperatorReply(ok=True, message=text + (f"; jog of {', '.join(jogs)} stopped" if jogs else ""))
         if isinstance(body, p.EStopRequest):
             return self._estop(body.reason)
         if isinstance(body, p.ResetRequest):
@@ -421,6 +425,7 @@ class Coordinator:
 
     def _estop(self, reason: str) -> p.OperatorReply:
         text = self.runner.pull_in(f"e-stop: {reason or 'operator'}")
+        self.jogs.stop_all()
         self.estop.set(True, reason or "operator e-stop")
         failed = self._send_all(p.EStop(reason), self.fleet.truck_names)
         message = f"e-stop latched; {text}"
@@ -481,8 +486,10 @@ class Coordinator:
         self._check_winch(request.truck, request.winch)
         what = f"jog {request.truck}/{request.winch}"
         self._manual_preconditions(request.truck, what)
-        until_s = self.fleet.to_truck_s(request.truck, self.clock() + request.duration_s)
-        self.fleet.send(request.truck, p.Jog(request.winch, request.rate_mps, until_s))
+        limits = self.fleet.view(request.truck).limits(request.winch)
+        if limits is not None and abs(request.rate_mps) > limits.max_speed_mps:
+            raise Refusal(f"{what} refused: {abs(request.rate_mps)} m/s exceeds the winch's {limits.max_speed_mps} m/s")
+        self.jogs.start(request.truck, request.winch, request.rate_mps, request.duration_s)
         return p.OperatorReply(ok=True, message=f"{what} at {request.rate_mps:+.3f} m/s for {request.duration_s} s")
 
     def _home(self, request: p.HomeRequest) -> p.OperatorReply:
@@ -529,6 +536,7 @@ class Coordinator:
             "estop_reason": self.estop.reason,
             "trucks": trucks,
             "move": None if move is None else move.as_dict(now),
+            "jogs": self.jogs.active(),
             "estimate": None if state is None else {**state.as_dict(), "age_s": now - state.time_s},
             "estimate_error": self.estimator.error,
             "faults": self._faults({view.name: view for view in self.fleet.views()}),

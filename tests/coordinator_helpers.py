@@ -121,6 +121,7 @@ class TruckPeer:
         self.telemetry_period_s = telemetry_period_s
         self.homed = homed
         self.tension_scale: dict[str, float] = {}
+        self.frozen = threading.Event()  # set: publish nothing (a hung agent whose session stays up)
         pairs = [index for index, pair in enumerate(robot.pairs) if pair.truck == truck]
         lengths = inverse_kinematics(robot, np.array(position_m))[0]
         tensions = cable_tensions(robot, np.array(position_m)).pair_tension_n[0]
@@ -165,6 +166,8 @@ class TruckPeer:
     def _report(self) -> None:
         next_presence_s = self.clock.now()
         while not self._stop.wait(self.telemetry_period_s):
+            if self.frozen.is_set():
+                continue
             winches = [p.WinchTelemetry(name, length, 0.0, tension * self.tension_scale.get(name, 1.0),
                                         "operation_enabled", self.homed)
                        for name, (length, tension) in self.winches.items()]

@@ -73,9 +73,9 @@ def coordinator_instant(peer: TruckPeer, truck_time_s: float) -> float:
     return truck_time_s - peer.offset_now_s()
 
 
-def pulled_in(peer: TruckPeer) -> p.Authority | None:
-    """The first authority that moved T_a earlier than the one before it, or None."""
-    grants = [received.body for received in peer.commands(p.Authority)]
+def pulled_in(peer: TruckPeer, move_id: str | None = None) -> p.Authority | None:
+    """The first authority (of ``move_id``) that moved T_a earlier than the one before it, or None."""
+    grants = [r.body for r in peer.commands(p.Authority) if move_id is None or r.body.move_id == move_id]
     return next((later for earlier, later in itertools.pairwise(grants) if later.until_s < earlier.until_s),
                 None)
 
@@ -143,14 +143,24 @@ def test_move_streams_signed_chunks_in_truck_clocks_and_stop_pulls_in(rig: Rig):
 
 
 @pytest.mark.timeout(90)
-def test_lost_truck_pulls_authority_in_for_the_others(rig: Rig):
+def test_silent_or_lost_truck_pulls_authority_in_for_the_others(rig: Rig):
     rig.wait_ready()
-    reply = rig.start_move()
+    first = rig.start_move()
+    rig.peers["t2"].frozen.set()  # hung agent: its session (and token) stay up, its telemetry stops
+    for name, peer in rig.peers.items():
+        wait_for(lambda peer=peer: pulled_in(peer), 5.0, f"pull-in on {name}")
+    move = rig.status()["move"]
+    assert move["move_id"] == first.move_id and "truck t2: telemetry" in move["reason"]
+    rig.peers["t2"].frozen.clear()
+    wait_for(lambda: rig.status()["move"]["state"] == "stopped", 10.0, "the first move to stop")
+    rig.wait_ready()
+
+    second = rig.start_move((0.0, 1.0, 3.0))
     rig.peers["t3"].close()  # the agent's session closes: its liveliness token vanishes
     for name in ("t1", "t2"):
-        wait_for(lambda name=name: pulled_in(rig.peers[name]), 5.0, f"pull-in on {name}")
+        wait_for(lambda name=name: pulled_in(rig.peers[name], second.move_id), 5.0, f"pull-in on {name}")
     move = rig.status()["move"]
-    assert move["move_id"] == reply.move_id and move["state"] in ("stopping", "stopped")
+    assert move["move_id"] == second.move_id and move["state"] in ("stopping", "stopped")
     assert "truck t3" in move["reason"]
     refused = rig.client.request(p.MoveRequest(target_m=(0.0, 0.0, 3.0)))
     assert not refused.ok and "truck t3 not present" in refused.message
@@ -166,6 +176,23 @@ def test_snag_estop_and_reset(rig: Rig):
     assert not refused.ok and "pair t2/w1" in refused.message
     rig.peers["t2"].tension_scale.clear()
     rig.wait_ready()
+
+    jog = rig.client.request(p.JogRequest(truck="t1", winch="w1", rate_mps=0.2, duration_s=0.5))
+    assert jog.ok, jog.message
+    peer = rig.peers["t1"]
+    wait_for(lambda: rig.status()["jogs"] == [], 5.0, "the jog to end")
+    jogs = peer.commands(p.Jog)
+    assert len(jogs) >= 3  # the truck's dead-man lease (0.3 s) is refreshed for the whole duration
+    ends = [received.body.until_s for received in jogs]
+    assert max(ends) - min(ends) < SAME_INSTANT_S  # one end (the clock estimate moves by microseconds)
+    assert jogs[0].body.until_s - jogs[0].time_s == pytest.approx(0.5, abs=0.05)
+    assert all(received.time_s < received.body.until_s for received in jogs)
+    assert rig.client.request(p.JogRequest(truck="t1", winch="w1", rate_mps=-0.2, duration_s=5.0)).ok
+    refused = rig.client.request(p.MoveRequest(target_m=(1.0, 0.0, 3.0)))
+    assert not refused.ok and "jog of t1/w1 running" in refused.message
+    stop = rig.client.request(p.StopRequest())
+    assert stop.ok and "jog of t1/w1 stopped" in stop.message
+    wait_for(lambda: peer.commands(p.Jog)[-1].body.rate_mps == 0.0, 5.0, "the zero-rate jog")
 
     rig.start_move()
     estop = rig.client.request(p.EStopRequest(reason="drill"))
