@@ -23,7 +23,3 @@ class Clock:
     def now(self) -> float:
         """Current time in seconds on this clock."""
         return (self._source() - self._epoch) * (1.0 + self.drift_ppm * 1e-6) + self.offset_s
-
-    def to_source(self, t_s: float) -> float:
-        """The source time (e.g. time.monotonic) at which this clock reads ``t_s``."""
-        return (t_s - self.offset_s) / (1.0 + self.drift_ppm * 1e-6) + self._epoch

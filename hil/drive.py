@@ -92,7 +92,6 @@ class EmulatedDrive:
         self.sto_active = False
         self.jammed = False  # shaft mechanically stuck (fault injection)
         self.fault_code = od.EMCY_NO_ERROR
-        self.emcy_log: list[int] = []
         self._power_on(time.monotonic() if now_s is None else now_s)
 
     # --- power and NMT ------------------------------------------------------------------------
@@ -373,7 +372,6 @@ class EmulatedDrive:
         self._send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
 
     def _emcy(self, code: int) -> None:
-        self.emcy_log.append(code)
         register = 1 if code else 0
         cob = int(self._values[(od.COB_ID_EMCY, 0)]) & 0x7FF
         self._emit(cob, struct.pack("<HB5x", code, register))

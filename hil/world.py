@@ -18,6 +18,7 @@ import json
 import sys
 from typing import Any
 
+from firmware_host import cia402 as od
 from firmware_host.config import BusConfig, TruckConfig, WinchConfig, load_truck_config
 from firmware_host.winch import CableModel
 from hil import faults
@@ -64,7 +65,7 @@ class World:
         drive = host.add_drive(winch.node_id, params, winch.eds_path)
         drive.motor_counts = model.counts(winch.homing.known_length_m + start_offset_m)
         drive.power_cycle()
-        rated_nm = int(drive.read(0x6076)) / 1000.0
+        rated_nm = int(drive.read(od.RATED_TORQUE)) / 1000.0
         drive.set_load_torque(model.torque_nm(load_tension_n, home_counts) / rated_nm * 1000.0)
         return drive
 
@@ -95,7 +96,7 @@ def drive_report(drive: EmulatedDrive) -> dict[str, Any]:
     """What the world tells a test about a drive."""
     return {"state": drive.state.value, "position_counts": drive.position_counts,
             "brake_engaged": drive.brake_engaged, "nmt_state": drive.nmt_state,
-            "fault_code": drive.fault_code, "token": int(drive.read(0x2000))}
+            "fault_code": drive.fault_code, "token": int(drive.read(od.POSITION_REFERENCE_TOKEN))}
 
 
 def _serve(world: World) -> None:
