@@ -48,6 +48,10 @@ class GnssError(RuntimeError):
     """The receiver did not deliver what was asked (no port, no fix of that quality in time, stale data)."""
 
 
+class GnssPortError(GnssError):
+    """The receiver's port cannot be opened (wrong path or URL, no permission, unplugged)."""
+
+
 def quality_name(quality: int) -> str:
     """The GGA fix-quality code with its name, e.g. ``4 (RTK fixed)``."""
     return f"{quality} ({FIX_QUALITY_NAMES.get(quality, 'unknown')})"
@@ -288,7 +292,7 @@ class GnssReader:
         try:
             self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=poll_s)
         except (serial.SerialException, ValueError, OSError) as error:
-            raise GnssError(f"cannot open GNSS receiver at {url}: {error}") from None
+            raise GnssPortError(f"cannot open GNSS receiver at {url}: {error}") from None
         self.url = url
         self._buffer = b""
         self.last_rmc: RmcFix | None = None
@@ -400,3 +404,23 @@ def _is_stale(
         if abs(offset) > max_clock_offset_s:
             return True
     return False
+
+
+def measure_position(
+    url: str,
+    count: int,
+    *,
+    qualities: frozenset[int] = frozenset({RTK_FIXED}),
+    timeout_s: float = 30.0,
+    max_differential_age_s: float | None = 30.0,
+    baudrate: int = DEFAULT_BAUDRATE,
+) -> tuple[AveragedFix, ReadStatistics]:
+    """Open the receiver, average ``count`` accepted fixes, close: what a pole-top survey needs.
+
+    Raises GnssError (port, timeout, quality, staleness) with a message naming the port and the cause.
+    """
+    with GnssReader(url, baudrate=baudrate) as reader:
+        fixes, stats = reader.read_fixes(
+            count, qualities=qualities, timeout_s=timeout_s, max_differential_age_s=max_differential_age_s
+        )
+    return average_fixes(fixes), stats

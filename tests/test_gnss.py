@@ -10,11 +10,13 @@ import pytest
 from firmware_host.gnss import (
     GgaFix,
     GnssError,
+    GnssPortError,
     GnssReader,
     NmeaError,
     RmcFix,
     average_fixes,
     checksum,
+    measure_position,
     parse_sentence,
 )
 from hil.gps import GpsConfig, GpsEmulator, gga_body, sentence
@@ -128,8 +130,15 @@ def test_reader_rejects_stale_and_lost_fixes() -> None:
 
 
 def test_reader_cannot_open() -> None:
-    with pytest.raises(GnssError, match="cannot open GNSS receiver at /nonexistent/tty"):
+    with pytest.raises(GnssPortError, match="cannot open GNSS receiver at /nonexistent/tty"):
         GnssReader("/nonexistent/tty")
+
+
+@pytest.mark.timeout(30)
+def test_measure_position_averages() -> None:
+    with _emulator(noise_m=0.005) as emulator:
+        fix, stats = measure_position(emulator.port_path, 5, timeout_s=10.0)
+    assert fix.count == 5 and fix.qualities == (4, 4, 4, 4, 4) and stats.sentences >= 5
 
 
 def test_average_needs_fixes() -> None:

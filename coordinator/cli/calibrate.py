@@ -96,7 +96,7 @@ def _ground(args: argparse.Namespace) -> CommandResult:
 
 
 def _gps(args: argparse.Namespace) -> CommandResult:
-    from firmware_host.gnss import GnssError, GnssReader, average_fixes, quality_name
+    from firmware_host.gnss import GnssError, GnssPortError, measure_position, quality_name
 
     robot = load_robot(args.robot)
     site = load_site(args.site)
@@ -106,18 +106,14 @@ def _gps(args: argparse.Namespace) -> CommandResult:
         raise InputError(f"--fixes: must be >= 1, got {args.fixes}")
     qualities = args.quality or [4]
     try:
-        reader = GnssReader(args.port, baudrate=args.baudrate)
-    except GnssError as error:
+        fix, stats = measure_position(
+            args.port, args.fixes, qualities=frozenset(qualities), timeout_s=args.timeout_s,
+            max_differential_age_s=args.max_correction_age_s, baudrate=args.baudrate,
+        )
+    except GnssPortError as error:
         raise InputError(str(error)) from None
-    with reader:
-        try:
-            fixes, stats = reader.read_fixes(
-                args.fixes, qualities=frozenset(qualities), timeout_s=args.timeout_s,
-                max_differential_age_s=args.max_correction_age_s,
-            )
-        except GnssError as error:
-            raise Refusal(str(error)) from None
-    fix = average_fixes(fixes)
+    except GnssError as error:  # the receiver did not deliver: a valid request that cannot be done
+        raise Refusal(str(error)) from None
     result = calibrate_pair_from_gps(
         robot, site, args.pair, fix, antenna_height_m=args.antenna_height_m, heading_deg=args.heading_deg,
         crossbar_length_m=args.crossbar_length_m, max_misalignment_deg=args.max_misalignment_deg,
