@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linprog
 
 from coordinator.robot import GRAVITY_MPS2, Robot
 
@@ -175,6 +174,8 @@ def _linear_program_tensions(
     matrix: np.ndarray, rhs: np.ndarray, lower: np.ndarray, upper: np.ndarray
 ) -> np.ndarray | None:
     """Tensions balancing ``matrix @ t = rhs`` within bounds with the largest smallest margin, or None."""
+    from scipy.optimize import linprog  # only here: keeps scipy.optimize out of every CLI start-up
+
     cables = matrix.shape[1]
     finite_upper = np.isfinite(upper)
     # Variables: t (cables), margin m; maximise m s.t. t - m >= lower, t + m <= upper.

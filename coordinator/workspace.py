@@ -28,13 +28,10 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import contourpy
 import numpy as np
-from matplotlib.axes import Axes
-from matplotlib.patches import PathPatch
-from matplotlib.path import Path as MplPath
 
 from coordinator.errors import InputError
 from coordinator.kinematics import inverse_kinematics
@@ -45,6 +42,10 @@ DEFAULT_STEP_M = 0.5
 # Coarser grids than this misrepresent a workspace of tens of metres; finer ones blow up memory.
 MIN_STEP_M = 0.01
 MAX_GRID_SAMPLES = 20_000_000
+
+if TYPE_CHECKING:  # matplotlib is imported where it is used: keeps it out of `rdcr ik` start-up
+    from matplotlib.axes import Axes
+    from matplotlib.path import Path as MplPath
 
 Progress = Callable[[int, int], None]
 
@@ -210,6 +211,8 @@ class Polygon:
 
     def path(self) -> MplPath:
         """A matplotlib compound path (exterior and holes) for drawing or point tests."""
+        from matplotlib.path import Path as MplPath
+
         rings = [self.exterior_m, *self.holes_m]
         vertices = np.concatenate([np.vstack([ring, ring[:1]]) for ring in rings])
         codes = np.concatenate(
@@ -219,6 +222,8 @@ class Polygon:
 
     def contains_xy(self, points_xy: np.ndarray) -> np.ndarray:
         """(N,) True for ground points (N, 2) inside the exterior and outside every hole."""
+        from matplotlib.path import Path as MplPath
+
         points = np.asarray(points_xy, dtype=float).reshape(-1, 2)
         inside = MplPath(self.exterior_m).contains_points(points)
         for hole in self.holes_m:
@@ -467,6 +472,8 @@ def plot_slice(
     Reusable: call again with ``draw_robot=False`` to overlay another slice, and draw your own shapes
     (e.g. a site polygon) on the same axes afterwards.
     """
+    from matplotlib.patches import PathPatch
+
     if draw_robot:
         plot_robot(ax, robot)
     for index, polygon in enumerate(ws_slice.polygons):
