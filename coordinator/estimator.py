@@ -81,13 +81,13 @@ def fuse(robot: Robot, readings: Mapping[str, PairReading], time_s: float,
          config: EstimatorConfig | None = None) -> FusedState:
     """Fuse one reading per pair (keyed ``TRUCK/WINCH``) into the end-effector state.
 
-    Raises RdcrError (naming the pair) for a missing pair and ForwardKinematicsError for lengths that
-    admit no position.
+    Raises RdcrError naming the missing pairs (no fresh telemetry, or the winch not homed) and
+    ForwardKinematicsError for lengths that admit no position.
     """
     config = config or EstimatorConfig()
     missing = [key for key in robot.keys if key not in readings]
     if missing:
-        raise RdcrError(f"no telemetry from {', '.join(missing)}")
+        raise RdcrError(f"no fresh reading of a homed winch from {', '.join(missing)}")
     ordered = [readings[key] for key in robot.keys]
     lengths = np.array([reading.length_m for reading in ordered])
     rates = np.array([reading.rate_mps for reading in ordered])

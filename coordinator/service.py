@@ -46,7 +46,7 @@ from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.estimator import Estimator, EstimatorConfig, PairReading
 from coordinator.fleet import FleetConfig, FleetLink
 from coordinator.motion import JogLeases, MotionConfig, MoveRunner
-from coordinator.planner import MotionLimits, PlannerConfig, plan_path
+from coordinator.planner import MotionLimits, PathRefusal, PlannerConfig, plan_path
 from coordinator.robot import Robot, load_robot
 from coordinator.site import Site, load_site
 from coordinator.zenoh_session import open_session
@@ -196,14 +196,14 @@ class Coordinator:
 
     # --- fleet data ----------------------------------------------------------------------------
     def _pair_readings(self) -> dict[str, PairReading]:
-        """Fresh telemetry of the robot's pairs (stale or missing ones left out)."""
+        """Fresh telemetry of the robot's homed pairs (stale, unhomed or missing ones left out)."""
         readings = {}
         views = {view.name: view for view in self.fleet.views()}
         for pair in self.robot.pairs:
             view = views[pair.truck]
             winch = view.winch(pair.winch)
             age_s = view.telemetry_age_s
-            if winch is None or age_s is None or age_s > self.config.fleet.telemetry_max_age_s:
+            if winch is None or not winch.homed or age_s is None or age_s > self.config.fleet.telemetry_max_age_s:
                 continue
             readings[pair.key] = PairReading(winch.length_m, winch.rate_mps, winch.tension_n)
         return readings
@@ -217,8 +217,10 @@ class Coordinator:
         faults = [f"fault {record.describe()}" for truck in dict.fromkeys(pair.truck for pair in self.robot.pairs)
                   for record in views[truck].faults]
         for pair in self.robot.pairs:
-            winch = views[pair.truck].winch(pair.winch)
-            if views[pair.truck].present and winch is not None and winch.fault:
+            view = views[pair.truck]
+            winch = view.winch(pair.winch)
+            reported = any(record.winch == pair.winch for record in view.faults)
+            if view.present and winch is not None and winch.fault and not reported:
                 faults.append(f"pair {pair.key}: fault {winch.fault}")
         state = self.estimator.latest()
         if state is not None:
@@ -336,6 +338,10 @@ class Coordinator:
         body = message.body
         try:
             reply = self._dispatch(body)
+        except PathRefusal as error:
+            reply = p.OperatorReply(ok=False, code=error.code, message=str(error),
+                                    data={"path_m": error.path_m, "point_m": list(error.point_m),
+                                          "pair": error.pair or "", "cause": error.cause})
         except RdcrError as error:
             reply = p.OperatorReply(ok=False, code=error.code, message=str(error))
         except Exception as error:

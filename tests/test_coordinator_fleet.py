@@ -92,6 +92,7 @@ def test_move_streams_signed_chunks_in_truck_clocks_and_stop_pulls_in(rig: Rig):
     outside = rig.client.request(p.MoveRequest(target_m=(0.0, 0.0, 20.0)))
     assert not outside.ok and outside.code == "refused_path"
     assert "target refused" in outside.message and "above the limit" in outside.message
+    assert outside.data["cause"] == "above_pulleys" and outside.data["point_m"] == [0.0, 0.0, 20.0]
 
     reply = rig.start_move()
     robot_hash = rig.robot.model_hash()
@@ -167,8 +168,16 @@ def test_silent_or_lost_truck_pulls_authority_in_for_the_others(rig: Rig):
 
 
 @pytest.mark.timeout(90)
-def test_snag_estop_and_reset(rig: Rig):
+def test_unhomed_snag_jog_estop_and_reset(rig: Rig):
     rig.wait_ready()
+    rig.peers["t3"].homed = False
+    status = wait_for(lambda: (s := rig.status())["estimate"] is None and s, 5.0, "the estimate to go")
+    assert "t3/w1" in status["estimate_error"] and "pair t3/w1: winch not homed" in status["not_ready"]
+    refused = rig.client.request(p.MoveRequest(target_m=(1.0, 0.0, 3.0)))
+    assert not refused.ok and "pair t3/w1: winch not homed" in refused.message
+    rig.peers["t3"].homed = True
+    rig.wait_ready()
+
     rig.peers["t2"].tension_scale["w1"] = 2.0  # t2's cable caught on something: twice the model's tension
     status = wait_for(lambda: (s := rig.status())["faults"] and s, 5.0, "the snag to show")
     assert any("pair t2/w1" in fault and "snagged" in fault for fault in status["faults"])
