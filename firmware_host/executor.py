@@ -177,12 +177,12 @@ class WinchExecutor:
                 self._wait(lambda: self.mode in (Mode.OFF, Mode.RUNNING), timeout_s, "fault reset")
             log.info("winch %s: fault reset by operator (was %s)", self.winch.name,
                      self.fault.reason if self.fault else "no fault")
-            self.fault = None
+            self.fault, self._error = None, None
             if self.mode is Mode.OFF:
                 self._set_mode(Mode.RESETTING)
         self._wait(lambda: self.mode is not Mode.RESETTING, timeout_s, "fault reset")
         with self._cond:
-            if self._error and self.mode is Mode.OFF and self.fault is None:
+            if self._error:  # the drive stayed in FAULT (the guards latch it again)
                 error, self._error = self._error, None
                 raise DriveError(error)
 
