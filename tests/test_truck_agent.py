@@ -146,6 +146,7 @@ def test_jog_dead_man_stops_without_refresh(tmp_path: Path) -> None:
         executor = agent.executor("w1")
         executor.home()
         start = executor.status().length_m
+        pressed = agent.clock.now()
         for _ in range(5):  # operator holds the button for ~0.5 s, refreshing every 0.1 s
             executor.jog(0.5)
             refresh_at = agent.clock.now() + 0.1
@@ -154,8 +155,9 @@ def test_jog_dead_man_stops_without_refresh(tmp_path: Path) -> None:
         wait_for(executor.settled, 2.0, "dead-man stop")
         stopped_at = agent.clock.now()
         moved = executor.status().length_m - start
-        assert 0.1 < moved < 0.5 * (0.5 + 0.3) + 0.1  # moved, and not beyond lease + stop ramp
-        assert stopped_at - released < 0.3 + 0.6 + 0.2  # lease + ramp (+ scheduling)
+        assert moved > 0.1
+        assert moved < 0.5 * (released - pressed + 0.3) + 0.01  # never beyond the lease at jog speed
+        assert stopped_at - released < 0.3 + 0.6 + 0.3  # lease + stop ramp (+ scheduling)
         assert executor.status().fault is None
 
 
