@@ -21,6 +21,7 @@ from coordinator.deployment import (
     Samples,
     crossbar_bearing_deg,
     evaluate_coverage,
+    parking_clearance_m,
     place_robot,
     polygon_centroid_m,
     polygon_perimeter_m,
@@ -190,6 +191,7 @@ def plan_payload(plan: DeploymentPlan, cases: list[SensitivityCase]) -> dict[str
             "trucks_m": plan.rule_of_thumb.trucks_m.tolist(),
             **rule,
             "coverage": _coverage_payload(plan.rule_of_thumb_coverage),
+            "parks_legally": parking_clearance_m(request, plan.rule_of_thumb.trucks_m) >= 0,
             "plan_perimeter_ratio": payload["truck_polygon"]["perimeter_m"] / rule["perimeter_m"],
         }
     return payload
@@ -226,6 +228,7 @@ def plan_text(payload: dict[str, Any]) -> str:
             f"  paper's rule of thumb (midpoint triangle holds the area): perimeter {rule['perimeter_m']:.1f} m, "
             f"covers {100 * rule['coverage']['fraction']:.1f} %"
             + (" with the margin" if rule["coverage"]["covered_with_margin"] else "")
+            + ("" if rule["parks_legally"] else " but parks a truck too close to the area or in a no-park zone")
             + f"; the plan's perimeter is {100 * rule['plan_perimeter_ratio']:.0f} % of it"
         )
     if payload["sensitivity"]:
