@@ -8,6 +8,7 @@ the drive runs in the HIL world process behind a pseudo-terminal, as behind a US
 Goal: 250 Hz in-process with p99 period error < 1 ms and < 0.1 % missed cycles.
 
     python -m benchmarks.bench_cycle [--duration S] [--rates 100 250 500] [--transports virtual slcan]
+                                     [--realtime-priority N]
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -68,8 +70,11 @@ class FrameCounter(can.Listener):
         self.count(msg)
 
 
-def _truck_file(folder: Path, cycle_hz: int, interface: str, channel: str, name: str) -> Path:
+def _truck_file(folder: Path, cycle_hz: int, interface: str, channel: str, name: str,
+                realtime_priority: int | None = None) -> Path:
     text = EXAMPLE.read_text()
+    if realtime_priority is not None:
+        text = f"realtime_priority = {realtime_priority}\n" + text
     replacements = {
         "cycle_hz = 250": f"cycle_hz = {cycle_hz}",
         'interface = "virtual"': f'interface = "{interface}"',
@@ -110,8 +115,9 @@ def _measure(agent: TruckAgent, duration_s: float) -> dict:
     }
 
 
-def run_virtual(cycle_hz: int, duration_s: float, folder: Path) -> dict:
-    config = load_truck_config(_truck_file(folder, cycle_hz, "virtual", f"bench-{cycle_hz}", f"v{cycle_hz}.toml"))
+def run_virtual(cycle_hz: int, duration_s: float, folder: Path, realtime_priority: int | None) -> dict:
+    config = load_truck_config(_truck_file(folder, cycle_hz, "virtual", f"bench-{cycle_hz}", f"v{cycle_hz}.toml",
+                                           realtime_priority))
     world = World("virtual")
     world.add_truck(config)
     agent = TruckAgent(config)
@@ -123,13 +129,14 @@ def run_virtual(cycle_hz: int, duration_s: float, folder: Path) -> dict:
         world.stop()
 
 
-def run_slcan(cycle_hz: int, duration_s: float, folder: Path) -> dict:
+def run_slcan(cycle_hz: int, duration_s: float, folder: Path, realtime_priority: int | None) -> dict:
     world_file = _truck_file(folder, cycle_hz, "slcan", "/dev/null", f"w{cycle_hz}.toml")
     world = subprocess.Popen([sys.executable, "-m", "hil.world", "--config", str(world_file)], cwd=ROOT,
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         pty = json.loads(world.stdout.readline())["buses"]["t1"]["channel"]
-        config = load_truck_config(_truck_file(folder, cycle_hz, "slcan", pty, f"s{cycle_hz}.toml"))
+        config = load_truck_config(_truck_file(folder, cycle_hz, "slcan", pty, f"s{cycle_hz}.toml",
+                                               realtime_priority))
         agent = TruckAgent(config)
         try:
             agent.start()
@@ -162,13 +169,16 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per cell (the issue asks 60)")
     parser.add_argument("--rates", type=int, nargs="+", default=[100, 250, 500])
     parser.add_argument("--transports", nargs="+", default=["virtual", "slcan"], choices=["virtual", "slcan"])
+    parser.add_argument("--realtime-priority", type=int, default=None,
+                        help="SCHED_FIFO priority of the control thread (the truck file's realtime_priority)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for transport in args.transports:
             for cycle_hz in args.rates:
                 run = run_virtual if transport == "virtual" else run_slcan
-                row = {"transport": transport, "cycle_hz": cycle_hz, **run(cycle_hz, args.duration, Path(tmp))}
+                result = run(cycle_hz, args.duration, Path(tmp), args.realtime_priority)
+                row = {"transport": transport, "cycle_hz": cycle_hz, **result}
                 rows.append(row)
                 print(format_rows([row]).splitlines()[-1], flush=True)
     print()
@@ -177,7 +187,11 @@ def main() -> None:
     if goal is not None:
         met = goal["p99_error_ms"] < 1.0 and goal["missed_pct"] < 0.1
         print(f"\ngoal (virtual, 250 Hz: p99 < 1 ms, missed < 0.1 %): {'met' if met else 'NOT met'}")
-    path = write_results("cycle", [], extra={"duration_s": args.duration, "cells": rows})
+    load = os.getloadavg()[0]
+    print(f"machine load average at the end: {load:.1f} on {os.cpu_count()} CPUs; "
+          f"real-time priority: {args.realtime_priority or 'none'}")
+    path = write_results("cycle", [], extra={"duration_s": args.duration, "realtime_priority": args.realtime_priority,
+                                             "load_average": load, "cells": rows})
     print(f"results: {path}")
 
 

@@ -58,7 +58,8 @@ class TruckAgent:
         self.executors = {name: WinchExecutor(link, store, self.sdo_worker, self.clock.now)
                           for name, link in self.links.items()}
         self.loop = ControlLoop(self.network, list(self.executors.values()), 1.0 / config.cycle_hz, self.clock,
-                                config.host_node_id, config.host_heartbeat_period_s)
+                                config.host_node_id, config.host_heartbeat_period_s,
+                                realtime_priority=config.realtime_priority)
         self.network.listeners.append(ErrorFrameListener(self.loop))
         if self.blackbox is not None:
             self.network.listeners.append(self.blackbox)

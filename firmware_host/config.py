@@ -135,6 +135,7 @@ class TruckConfig:
     state_dir: Path = Path("state")
     blackbox_dir: Path | None = None
     blackbox_max_bytes: int = 50_000_000
+    realtime_priority: int | None = None  # SCHED_FIFO priority of the control thread (None: best effort)
 
     @property
     def cycle_hz(self) -> float:
@@ -352,6 +353,7 @@ def parse_truck_config(data: dict[str, Any], path: Path) -> TruckConfig:
         state_dir=(base_dir / top.string("state_dir", "state")).resolve(),
         blackbox_dir=None if blackbox is None else (base_dir / blackbox).resolve(),
         blackbox_max_bytes=top.number("blackbox_max_bytes", 50_000_000, low=10_000, integer=True),
+        realtime_priority=top.number("realtime_priority", None, low=1, high=99, integer=True),
     )
     if config.drive_heartbeat_consumer_s <= config.host_heartbeat_period_s:
         raise top.fail("drive_heartbeat_consumer_s",

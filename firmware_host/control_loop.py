@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import statistics
 import sys
 import threading
@@ -50,13 +51,15 @@ class ControlLoop:
     """Runs the executors of one bus at a fixed period on the agent clock."""
 
     def __init__(self, network: CanNetwork, executors: list[WinchExecutor], period_s: float, clock: Clock,
-                 host_node_id: int, host_heartbeat_period_s: float, history: int = 200_000) -> None:
+                 host_node_id: int, host_heartbeat_period_s: float, history: int = 200_000,
+                 realtime_priority: int | None = None) -> None:
         self.network = network
         self.executors = executors
         self.period_s = period_s
         self.clock = clock
         self.host_node_id = host_node_id
         self.host_heartbeat_period_s = host_heartbeat_period_s
+        self.realtime_priority = realtime_priority
         self._periods: deque[float] = deque(maxlen=history)
         self._cycles = self._missed = 0
         self._worst_stall_s = 0.0
@@ -104,7 +107,18 @@ class ControlLoop:
         except can.CanError as error:
             self.trip_all("bus_error", f"CAN send of 0x{can_id:03X} failed: {error}")
 
+    def _go_realtime(self) -> None:
+        """SCHED_FIFO for this thread (as systemd's CPUSchedulingPolicy=fifo would give the service)."""
+        if self.realtime_priority is None:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+        except (OSError, AttributeError) as error:
+            log.warning("control loop: no real-time priority %d (%s); running best-effort",
+                        self.realtime_priority, error)
+
     def _run(self) -> None:
+        self._go_realtime()
         deadline = self.clock.now() + self.period_s
         next_heartbeat = deadline
         self._started_s = deadline

@@ -65,6 +65,7 @@ BAD_INPUTS = [
     ("host_node_id", 1, "host_node_id: 1 is also winches.w1.node_id"),
     ("drive_heartbeat_consumer_s", 0.01, "drive_heartbeat_consumer_s: must be >= 0.02"),
     ("winches", {}, "winches: needs at least one winch"),
+    ("realtime_priority", 0, "realtime_priority: must be >= 1"),
 ]
 
 
