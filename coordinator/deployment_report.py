@@ -235,7 +235,7 @@ def plan_text(payload: dict[str, Any]) -> str:
         lines.append("  tolerances (coverage of the area when off plan; worst direction):")
         for case in payload["sensitivity"]:
             bearing = case["worst_bearing_deg"]
-            direction = "" if bearing is None else f" (worst: {compass_point(bearing)})"
+            direction = "" if bearing is None or case["lost_fraction"] <= 0 else f" (worst: {compass_point(bearing)})"
             lines.append(f"    {case['case']:<24} {100 * case['fraction']:5.1f} %  "
                          f"lost {100 * case['lost_fraction']:4.1f} %{direction}")
     lines.append(f"  planned in {payload['elapsed_s']:.1f} s ({payload['evaluations']} placements evaluated)")
