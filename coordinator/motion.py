@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coordinator.errors import Refusal
+from coordinator.errors import InputError, Refusal
 from coordinator.fleet import FleetLink
 from coordinator.planner import CablePlan, plan_chunks
 from firmware_host.protocol import Authority, Jog, SetModel, Stop, TrajectoryChunk
@@ -57,6 +57,16 @@ class MotionConfig:
     samples_per_chunk: int = 50
     arrival_tolerance_m: float = 0.02
     settle_timeout_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.start_margin_s < self.lead_s < self.authority_horizon_s:
+            raise InputError("motion config: need 0 < start_margin_s < lead_s < authority_horizon_s (the first "
+                             "authority must reach past t0)")
+        if not self.authority_period_s + self.extend_guard_s < self.authority_horizon_s:
+            raise InputError("motion config: authority_period_s + extend_guard_s must stay below "
+                             "authority_horizon_s, or authority lapses between renewals")
+        if not 0 < self.stop_lead_s < self.authority_horizon_s:
+            raise InputError("motion config: need 0 < stop_lead_s < authority_horizon_s")
 
 
 @dataclass

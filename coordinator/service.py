@@ -93,7 +93,7 @@ class EStopLatch:
             self.latched, self.reason = True, f"e-stop state file {path} unreadable ({error}); reset to clear"
 
     def set(self, latched: bool, reason: str = "") -> None:
-        """Latch or clear, and persist."""
+        """Latch or clear (in memory at once), then persist; OSError if the file cannot be written."""
         self.latched, self.reason = latched, reason
         data = {"latched": latched, "reason": reason,
                 "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
@@ -432,9 +432,12 @@ class Coordinator:
     def _estop(self, reason: str) -> p.OperatorReply:
         text = self.runner.pull_in(f"e-stop: {reason or 'operator'}")
         self.jogs.stop_all()
-        self.estop.set(True, reason or "operator e-stop")
         failed = self._send_all(p.EStop(reason), self.fleet.truck_names)
         message = f"e-stop latched; {text}"
+        try:
+            self.estop.set(True, reason or "operator e-stop")
+        except OSError as error:  # latched in memory all the same
+            message += f"; the latch could not be persisted to {self.estop.path}: {error.strerror or error}"
         if failed:
             message += f"; EStop not delivered to {', '.join(failed)}"
         return p.OperatorReply(ok=True, message=message, data={"unreached": failed})

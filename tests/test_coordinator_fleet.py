@@ -7,6 +7,7 @@ streaming ahead of authority, and the pull-in on an operator stop, a lost truck 
 from __future__ import annotations
 
 import itertools
+import signal
 from pathlib import Path
 
 import pytest
@@ -218,3 +219,22 @@ def test_unhomed_snag_jog_estop_and_reset(rig: Rig):
     for name, peer in rig.peers.items():
         wait_for(lambda peer=peer: peer.commands(p.Reset), 5.0, f"Reset on {name}")
     assert not rig.status()["estop_latched"]
+
+
+@pytest.mark.timeout(90)
+def test_a_stalled_coordinator_never_extends_a_lapsed_authority(rig: Rig):
+    rig.wait_ready()
+    reply = rig.start_move()
+    rig.service.process.send_signal(signal.SIGSTOP)  # longer than the horizon, shorter than the Zenoh lease
+    try:
+        stalled_at = {name: peer.clock.now() for name, peer in rig.peers.items()}
+        wait_for(lambda: all(peer.clock.now() > stalled_at[name] + 0.7 for name, peer in rig.peers.items()),
+                 5.0, "the stall")
+        granted = {name: max(r.body.until_s for r in peer.commands(p.Authority)) for name, peer in rig.peers.items()}
+        assert all(granted[name] < peer.clock.now() for name, peer in rig.peers.items())  # every T_a has passed
+    finally:
+        rig.service.process.send_signal(signal.SIGCONT)
+    move = wait_for(lambda: (m := rig.status()["move"])["state"] != "running" and m, 5.0, "the move to end")
+    assert move["move_id"] == reply.move_id and move["state"] in ("stopping", "stopped")
+    for name, peer in rig.peers.items():  # the ramp already began on every truck: irrevocable, never extended
+        assert max(r.body.until_s for r in peer.commands(p.Authority)) == granted[name]
