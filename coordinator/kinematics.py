@@ -18,6 +18,8 @@ from coordinator.robot import Robot
 # Inconsistency tolerated between measured lengths and the model before FK refuses.
 DEFAULT_FK_TOLERANCE_M = 5e-3
 _GAUSS_NEWTON_ITERATIONS = 8
+# Rows per block in trilaterate: keeps its temporaries in cache.
+_CHUNK_ROWS = 8192
 # Levenberg damping of the Gauss-Newton normal matrix (its trace is the pair count): keeps the step
 # defined when the start lies in the pulleys' plane (no vertical information), negligible otherwise.
 _GAUSS_NEWTON_DAMPING = 1e-12
@@ -76,9 +78,21 @@ def trilaterate(
         raise ValueError(f"root must be 'lower' or 'upper', got {root!r}")
     centres = np.asarray(centres_m, dtype=float).reshape(-1, 3, 3)
     radii = np.asarray(radii_m, dtype=float).reshape(-1, 3)
+    count = max(len(centres), len(radii))
+    if len(centres) not in (1, count) or len(radii) not in (1, count):
+        raise ValueError(f"{len(centres)} centre triples do not match {len(radii)} radius triples")
+    points, miss = np.empty((count, 3)), np.empty(count)
+    for start in range(0, count, _CHUNK_ROWS):
+        block = slice(start, start + _CHUNK_ROWS)
+        points[block], miss[block] = _trilaterate_block(
+            centres if len(centres) == 1 else centres[block], radii if len(radii) == 1 else radii[block], root
+        )
+    return points, miss
+
+
+def _trilaterate_block(centres: np.ndarray, radii: np.ndarray, root: str) -> tuple[np.ndarray, np.ndarray]:
+    """``trilaterate`` on one chunk; the frame has one row per centre triple (1 when shared)."""
     c1, c2, c3 = centres[:, 0], centres[:, 1], centres[:, 2]
-    r1, r2, r3 = radii[:, 0], radii[:, 1], radii[:, 2]
-    # The frame (ex, ey, ez, d, i, j) has one row per centre triple: 1 when shared, else N.
     d12 = c2 - c1
     d = np.linalg.norm(d12, axis=1)
     ex = d12 / d[:, None]
@@ -88,16 +102,25 @@ def trilaterate(
     j = np.linalg.norm(ey_raw, axis=1)
     ey = ey_raw / j[:, None]
     ez = np.cross(ex, ey)
-    x = (r1**2 - r2**2 + d**2) / (2 * d)
-    y = (r1**2 - r3**2 + i**2 + j**2) / (2 * j) - i * x / j
-    z_squared = r1**2 - x**2 - y**2
-    z = np.sqrt(np.maximum(z_squared, 0.0))
+    # Per-row work on contiguous 1-D components (radii squared once).
+    r1_sq, r2_sq, r3_sq = np.ascontiguousarray(radii.T) ** 2
+    x = (r1_sq - r2_sq + d**2) / (2 * d)
+    y = (r1_sq - r3_sq + i**2 + j**2) / (2 * j) - (i / j) * x
+    z_squared = r1_sq - x * x - y * y
     # Choose the sign of z along ez so that the root has the requested world height.
     sign = np.where(ez[:, 2] >= 0, -1.0, 1.0) if root == "lower" else np.where(ez[:, 2] >= 0, 1.0, -1.0)
-    points = c1 + x[:, None] * ex + y[:, None] * ey + (sign * z)[:, None] * ez
+    z = sign * np.sqrt(np.maximum(z_squared, 0.0))
+    points = np.empty((len(x), 3))
+    for k in range(3):
+        points[:, k] = c1[:, k] + x * ex[:, k] + y * ey[:, k] + z * ez[:, k]
     # At the radical centre every sphere has the same power -z^2: distance_k = sqrt(r_k^2 - z^2).
     shortfall = np.maximum(-z_squared, 0.0)
-    miss = np.max(np.sqrt(radii**2 + shortfall[:, None]) - radii, axis=1)
+    miss = np.zeros(len(x))
+    short = np.flatnonzero(shortfall > 0)
+    if len(short):
+        for r_sq in (r1_sq, r2_sq, r3_sq):
+            r_short = r_sq if len(r_sq) == 1 else r_sq[short]
+            miss[short] = np.maximum(miss[short], np.sqrt(r_short + shortfall[short]) - np.sqrt(r_short))
     return points, miss
 
 
