@@ -119,7 +119,8 @@ def _serve(world: World) -> None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m hil.world", description="HIL world process")
     parser.add_argument("--config", action="append", required=True, help="truck file (repeatable)")
-    parser.add_argument("--transport", default="slcan", choices=("slcan", "virtual"))
+    parser.add_argument("--transport", default="slcan", choices=("slcan", "socketcan"),
+                        help="how agents in other processes reach the drives")
     parser.add_argument("--start-offset", type=float, default=0.0, help="shaft offset from the homing length, m")
     args = parser.parse_args(argv)
     world = World(args.transport)
