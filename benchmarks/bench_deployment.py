@@ -27,11 +27,11 @@ from coordinator.deployment import (
     Samples,
     parking_clearance_m,
     place_robot,
-    plan_deployment,
     point_margin,
     polygon_centroid_m,
     polygon_perimeter_m,
 )
+from coordinator.deployment_search import plan_deployment
 from coordinator.robot import Robot, load_robot
 from coordinator.site import load_site
 

@@ -14,15 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.deployment import (
-    DeploymentRequest,
-    NoParkZone,
-    facing_angles_rad,
-    plan_deployment,
-    rule_of_thumb_trucks_m,
-    signed_distance_m,
-)
+from coordinator.deployment import DeploymentRequest, NoParkZone, facing_angles_rad, signed_distance_m
 from coordinator.deployment_report import left_out_statement, sensitivity
+from coordinator.deployment_search import plan_deployment, rule_of_thumb_trucks_m
 from coordinator.errors import InputError, Refusal
 from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import Robot

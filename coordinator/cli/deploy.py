@@ -10,9 +10,10 @@ import argparse
 from pathlib import Path
 
 from coordinator.cli.main import CommandResult, finite_float
-from coordinator.deployment import CHECK_SAMPLES, OPTIMISER_SAMPLES, plan_deployment
+from coordinator.deployment import CHECK_SAMPLES, OPTIMISER_SAMPLES
 from coordinator.deployment_inputs import load_no_park_zones, request_for_site
 from coordinator.deployment_report import plan_payload, plan_text, sensitivity
+from coordinator.deployment_search import plan_deployment
 from coordinator.errors import InputError, Refusal
 from coordinator.robot import load_robot, save_robot
 from coordinator.site import load_site
