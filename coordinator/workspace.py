@@ -42,6 +42,8 @@ DEFAULT_STEP_M = 0.5
 # Coarser grids than this misrepresent a workspace of tens of metres; finer ones blow up memory.
 MIN_STEP_M = 0.01
 MAX_GRID_SAMPLES = 20_000_000
+# Grid samples handed to the statics at once: bounds the memory of the 4-pair matrices.
+_GRID_BLOCK = 65_536
 
 if TYPE_CHECKING:  # matplotlib is imported where it is used: keeps it out of `rdcr ik` start-up
     from matplotlib.axes import Axes
@@ -352,13 +354,16 @@ def evaluate_grid(
             f"grid of {len(x)} x {len(y)} x {len(heights)} samples exceeds {MAX_GRID_SAMPLES:,}: use a larger step"
         )
     grid_x, grid_y = np.meshgrid(x, y)
-    feasible = np.empty((len(heights), len(y), len(x)), dtype=bool)
+    flat_x, flat_y = grid_x.ravel(), grid_y.ravel()
+    feasible = np.empty((len(heights), len(y) * len(x)), dtype=bool)
     for index, z in enumerate(heights):
-        points = np.column_stack([grid_x.ravel(), grid_y.ravel(), np.full(grid_x.size, z)])
-        feasible[index] = condition.contains(robot, points).reshape(grid_x.shape)
+        for start in range(0, len(flat_x), _GRID_BLOCK):
+            block = slice(start, start + _GRID_BLOCK)
+            points = np.column_stack([flat_x[block], flat_y[block], np.full(len(flat_x[block]), z)])
+            feasible[index, block] = condition.contains(robot, points)
         if progress is not None:
             progress(index + 1, len(heights))
-    return feasible
+    return feasible.reshape(len(heights), len(y), len(x))
 
 
 def workspace_slices(
