@@ -107,6 +107,11 @@ class Move:
         """True once the final chunk of every pair has been sent."""
         return self.sent_chunks >= len(next(iter(self.chunks.values())))
 
+    def fully_granted(self) -> bool:
+        """True once every sample is streamed and authority covers all of them (the ramp's share included)."""
+        return (self.all_streamed() and self.authority_s is not None
+                and self.authority_s >= latest_authority_s(self.streamed_end_s(), self.ramp_s) - 1e-9)
+
     def progress(self, now_s: float) -> float:
         """Fraction of the planned duration elapsed (frozen when the move stopped)."""
         if self.plan.duration_s <= 0:
@@ -240,6 +245,8 @@ class MoveRunner:
             if move.state == RUNNING:
                 if problems:
                     self.pull_in("; ".join(problems))
+                elif move.fully_granted():
+                    pass  # authority reaches the end of the samples: the trucks finish at rest, nothing to renew
                 elif move.authority_s is not None and now >= move.authority_s - self.config.extend_guard_s:
                     self._end(move, STOPPING, "authority lapsed before it could be extended (coordinator late)", now)
                 elif now - self._last_grant_s >= self.config.authority_period_s:

@@ -63,13 +63,21 @@ _MAX_QUEUED_REQUESTS = 64
 class ServiceConfig:
     """Everything tunable of the coordinator service (SI units, coordinator clock)."""
 
-    max_clock_uncertainty_s: float = 1e-3
+    max_clock_uncertainty_s: float = 1e-3  # to start a move
+    # While a move runs its chunks are already mapped; a worse estimate only skews where each truck's ramp
+    # starts (path speed x the error), so a running move stops only beyond this many times the bound.
+    running_uncertainty_factor: float = 5.0
     max_start_speed_mps: float = 0.02  # a move starts only from (near) rest
     supervise_period_s: float = 0.02
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
     fleet: FleetConfig = field(default_factory=FleetConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+
+    def __post_init__(self) -> None:
+        if not (0 < self.max_clock_uncertainty_s < 1.0 and self.running_uncertainty_factor >= 1):  # NaN fails too
+            raise InputError(f"clock uncertainty bound {self.max_clock_uncertainty_s * 1e3} ms must be within "
+                             f"0..1000 ms, and its running factor {self.running_uncertainty_factor} >= 1")
 
 
 def _default_state_dir() -> Path:
@@ -227,8 +235,9 @@ class Coordinator:
             faults.extend(state.snags)
         return faults
 
-    def _fleet_problems(self) -> list[str]:
-        """Why a move could not run now (empty when every truck of the robot is ready)."""
+    def _fleet_problems(self, *, running: bool = False) -> list[str]:
+        """Why a move could not start (or, ``running``, go on) now; empty when every truck is ready."""
+        bound_s = self.config.max_clock_uncertainty_s * (self.config.running_uncertainty_factor if running else 1.0)
         problems = []
         views = {view.name: view for view in self.fleet.views()}
         for truck in dict.fromkeys(pair.truck for pair in self.robot.pairs):
@@ -244,9 +253,9 @@ class Coordinator:
                                 "another site key)")
             if view.clock_uncertainty_s is None:
                 problems.append(f"truck {truck}: clock not synchronised yet")
-            elif view.clock_uncertainty_s > self.config.max_clock_uncertainty_s:
+            elif view.clock_uncertainty_s > bound_s:
                 problems.append(f"truck {truck}: clock uncertainty {view.clock_uncertainty_s * 1e3:.2f} ms exceeds "
-                                f"{self.config.max_clock_uncertainty_s * 1e3:.2f} ms")
+                                f"{bound_s * 1e3:.2f} ms")
             if view.telemetry_age_s is None:
                 problems.append(f"truck {truck}: no telemetry yet")
             elif view.telemetry_age_s > self.config.fleet.telemetry_max_age_s:
@@ -294,7 +303,7 @@ class Coordinator:
                 move = self.runner.active()
                 if move is None:
                     continue
-                self.runner.tick(self._fleet_problems())
+                self.runner.tick(self._fleet_problems(running=True))
                 state = self.estimator.latest()
                 self.runner.check_arrival(None if state is None else state.position_m)
             except Exception:  # the supervisor must keep running; a failure here is a bug to see in the log
@@ -584,6 +593,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
     parser.add_argument("--audit-log", help="audit log file (JSON lines; default STATE_DIR/audit.jsonl)")
     parser.add_argument("--state-dir", help=f"state directory (default {_default_state_dir()})")
+    parser.add_argument("--max-clock-uncertainty-ms", type=float, default=ServiceConfig.max_clock_uncertainty_s * 1e3,
+                        help="clock-sync bound to start a move (default %(default)s ms)")
     parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return parser
 
@@ -603,7 +614,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
         sys.exit(2)
     try:
-        coordinator = Coordinator(session, site, robot, keyring, audit_log=args.audit_log, state_dir=args.state_dir)
+        config = ServiceConfig(max_clock_uncertainty_s=args.max_clock_uncertainty_ms * 1e-3)
+        coordinator = Coordinator(session, site, robot, keyring, audit_log=args.audit_log, state_dir=args.state_dir,
+                                  config=config)
         coordinator.start()
     except RdcrError as error:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)

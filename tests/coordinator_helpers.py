@@ -4,7 +4,9 @@
 its own Zenoh session and skewed clock, a liveliness token, Presence and Telemetry of a platform held at
 rest at one position (lengths by inverse kinematics, tensions by statics), the protocol's own clock
 responder, and a command subscriber that checks every command with the real ``CommandVerifier`` and
-records it. It does not play trajectories back.
+records it. With ``follow=True`` its winches follow what they are sent through the truck's own
+``TrajectoryPlayback`` (authority, stop ramp): the reported length is the playback's setpoint, as if the
+drive tracked it perfectly (no drives, no plant; tensions stay those of the start pose).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
 from firmware_host.clock import Clock
 from firmware_host.keys import Keyring
+from firmware_host.playback import PlaybackError, TrajectoryPlayback
 
 ROOT = Path(__file__).resolve().parent.parent
 SITE_FILE = ROOT / "examples" / "site-paper.toml"
@@ -52,12 +55,14 @@ class ServiceProcess:
     """``python -m coordinator.service`` in a subprocess; ``stop()`` sends SIGTERM and returns the exit code."""
 
     def __init__(self, endpoint: str, keys: Path, state_dir: Path, *, robot: Path = ROBOT_FILE,
-                 site: Path = SITE_FILE, audit_log: Path | None = None) -> None:
+                 site: Path = SITE_FILE, audit_log: Path | None = None, max_clock_uncertainty_ms: float = 10.0) -> None:
         self.endpoint = endpoint
         self.audit_log = audit_log or state_dir / "audit.jsonl"
         command = [sys.executable, "-m", "coordinator.service", "--site", str(site), "--robot", str(robot),
                    "--keys", str(keys), "--listen", endpoint, "--state-dir", str(state_dir),
-                   "--audit-log", str(self.audit_log), "--log-level", "warning"]
+                   "--audit-log", str(self.audit_log), "--log-level", "warning",
+                   # A loaded 2-core machine: the clock-sync bound is ~1 ms, with spikes of several ms under load.
+                   "--max-clock-uncertainty-ms", str(max_clock_uncertainty_ms)]
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                         cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self._ready = threading.Event()
@@ -113,7 +118,7 @@ class TruckPeer:
 
     def __init__(self, endpoint: str, truck: str, robot: Robot, position_m: tuple[float, float, float],
                  keyring: Keyring, *, offset_s: float = 0.0, homed: bool = True, heartbeat_period_s: float = 0.2,
-                 telemetry_period_s: float = 0.04, site: str = SITE_NAME) -> None:
+                 telemetry_period_s: float = 0.04, site: str = SITE_NAME, follow: bool = False) -> None:
         self.truck = truck
         self.site = site
         self.clock = Clock(offset_s=offset_s)
@@ -127,6 +132,9 @@ class TruckPeer:
         tensions = cable_tensions(robot, np.array(position_m)).pair_tension_n[0]
         self.winches = {robot.pairs[i].winch: (float(lengths[i]), float(tensions[i])) for i in pairs}
         self.robot_hash = ""
+        self.follow = follow
+        self.playbacks: dict[str, TrajectoryPlayback] = {}
+        self.playback_errors: list[str] = []
         self.received: list[Received] = []
         self.verifier = p.CommandVerifier(keyring, clock=self.clock.now)
         self.outbox = p.Outbox(truck, clock=self.clock.now)
@@ -145,10 +153,39 @@ class TruckPeer:
         arrived_s = self.clock.now()
         verdict = self.verifier.verify(sample.payload, str(sample.key_expr))
         if verdict.accepted:
-            if isinstance(verdict.message.body, p.SetModel):
-                self.robot_hash = verdict.message.body.robot_hash
+            body = verdict.message.body
+            if isinstance(body, p.SetModel):
+                self.robot_hash = body.robot_hash
             with self._lock:
                 self.received.append(Received(arrived_s, verdict.message))
+                if self.follow:
+                    self._play(body, arrived_s)
+
+    def _play(self, body: object, now_s: float) -> None:
+        try:
+            if isinstance(body, p.TrajectoryChunk):
+                playback = self.playbacks.get(body.winch)
+                if playback is None or playback.move_id != body.move_id:
+                    playback = self.playbacks[body.winch] = TrajectoryPlayback(body.move_id, body.winch,
+                                                                               body.robot_hash)
+                playback.add_chunk(body.t0_s, body.step_s, body.lengths_m, body.rates_mps, body.final)
+            elif isinstance(body, p.Authority):
+                for playback in self.playbacks.values():
+                    if playback.move_id == body.move_id:
+                        playback.grant(body.until_s, body.ramp_s, now_s)
+        except (PlaybackError, ValueError) as error:
+            self.playback_errors.append(str(error))
+
+    def _winch_state(self, name: str) -> tuple[float, float]:
+        """(length, rate) now: the playback's setpoint when following, else the held length."""
+        length, _ = self.winches[name]
+        with self._lock:
+            playback = self.playbacks.get(name)
+            setpoint = playback.sample(self.clock.now()) if playback is not None else None
+        if setpoint is None:
+            return length, 0.0
+        self.winches[name] = (setpoint.length_m, self.winches[name][1])
+        return setpoint.length_m, setpoint.rate_mps
 
     def commands(self, kind: type) -> list[Received]:
         """The accepted commands of one type, in arrival order."""
@@ -168,9 +205,9 @@ class TruckPeer:
         while not self._stop.wait(self.telemetry_period_s):
             if self.frozen.is_set():
                 continue
-            winches = [p.WinchTelemetry(name, length, 0.0, tension * self.tension_scale.get(name, 1.0),
-                                        "operation_enabled", self.homed)
-                       for name, (length, tension) in self.winches.items()]
+            winches = [p.WinchTelemetry(name, *self._winch_state(name),
+                                        tension * self.tension_scale.get(name, 1.0), "operation_enabled", self.homed)
+                       for name, (_, tension) in self.winches.items()]
             self._put("telemetry", p.Telemetry(self.truck, winches, robot_hash=self.robot_hash))
             if self.clock.now() >= next_presence_s:
                 next_presence_s = self.clock.now() + self.heartbeat_period_s

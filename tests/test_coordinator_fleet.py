@@ -10,11 +10,13 @@ import itertools
 import signal
 from pathlib import Path
 
+import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer, wait_for
 
 from coordinator.audit import read_audit_log
 from coordinator.cli.fleet import CoordinatorClient
+from coordinator.cli.main import run
 from coordinator.robot import load_robot
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import protocol as p
@@ -29,13 +31,13 @@ SAME_INSTANT_S = 1e-3  # the coordinator's clock estimate is good to 1 ms
 class Rig:
     """A coordinator process, a client and one peer per truck."""
 
-    def __init__(self, tmp_path: Path, *, homed: bool = True) -> None:
+    def __init__(self, tmp_path: Path, *, follow: bool = False) -> None:
         self.keyring = generate_key_file(tmp_path / "keys.toml", "k1")
         self.robot = load_robot(ROBOT_FILE)
         self.service = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
         self.client = CoordinatorClient(self.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester")
         self.peers = {name: TruckPeer(self.service.endpoint, name, self.robot, START_M, self.keyring,
-                                      offset_s=offset, homed=homed)
+                                      offset_s=offset, follow=follow)
                       for name, offset in OFFSETS_S.items()}
 
     def status(self) -> dict:
@@ -238,3 +240,43 @@ def test_a_stalled_coordinator_never_extends_a_lapsed_authority(rig: Rig):
     assert move["move_id"] == reply.move_id and move["state"] in ("stopping", "stopped")
     for name, peer in rig.peers.items():  # the ramp already began on every truck: irrevocable, never extended
         assert max(r.body.until_s for r in peer.commands(p.Authority)) == granted[name]
+
+
+@pytest.fixture
+def following_rig(tmp_path: Path):
+    setup = Rig(tmp_path, follow=True)
+    try:
+        yield setup
+    finally:
+        setup.close()
+
+
+def distance_to_segment_m(point: np.ndarray, start: np.ndarray, end: np.ndarray) -> tuple[float, float]:
+    """Distance of ``point`` from the segment and the fraction along it of its projection."""
+    direction = end - start
+    fraction = float(np.dot(point - start, direction) / np.dot(direction, direction))
+    return float(np.linalg.norm(point - (start + np.clip(fraction, 0, 1) * direction))), fraction
+
+
+@pytest.mark.timeout(90)
+def test_moves_complete_and_a_stop_ends_on_the_path(following_rig: Rig, capsys, monkeypatch):
+    rig = following_rig
+    rig.wait_ready()
+    monkeypatch.setenv("RDCR_CONNECT", rig.service.endpoint)
+    monkeypatch.setenv("RDCR_SITE", SITE_NAME)
+    capsys.readouterr()
+    assert run(["move", "1", "0.5", "3", "--wait"]) == 0  # the CLI waits for the coordinator's verdict
+    assert "done: arrived within" in capsys.readouterr().out
+    assert rig.status()["estimate"]["position_m"] == pytest.approx([1.0, 0.5, 3.0], abs=0.02)
+
+    start, target = np.array([1.0, 0.5, 3.0]), np.array([-1.5, -0.5, 3.5])
+    reply = rig.client.request(p.MoveRequest(target_m=tuple(target.tolist())))
+    assert reply.ok, reply.message
+    wait_for(lambda: rig.status()["move"]["progress"] > 0.4, 10.0, "the move to be under way")
+    assert rig.client.request(p.StopRequest(reason="test")).ok
+    wait_for(lambda: rig.status()["move"]["state"] == "stopped", 10.0, "the stop")
+    estimate = wait_for(lambda: (e := rig.status()["estimate"])["speed_mps"] < 1e-3 and e, 5.0, "rest")
+    off_path_m, fraction = distance_to_segment_m(np.array(estimate["position_m"]), start, target)
+    assert off_path_m < 5e-3  # every truck ramped from the same instant: at rest on the path ...
+    assert 0.4 < fraction < 1.0  # ... part of the way along it
+    assert all(not peer.playback_errors for peer in rig.peers.values())
