@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import subprocess
 import sys
@@ -37,7 +38,8 @@ def _json(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, dict]:
 def _error(capsys: pytest.CaptureFixture[str], expected_code: int, *argv: str) -> str:
     code, payload = _json(capsys, *argv)
     assert code == expected_code, payload
-    assert payload["error"]["code"] == {2: "invalid_input", 3: None}.get(expected_code) or expected_code == 3
+    expected = {"invalid_input"} if expected_code == 2 else {"refused", "no_forward_solution"}
+    assert payload["error"]["code"] in expected
     return payload["error"]["message"]
 
 
@@ -169,6 +171,22 @@ def test_workspace_text_and_four_pairs(capsys) -> None:
     assert err == ""  # no progress bar when stderr is not a terminal
     code, payload = _json(capsys, "workspace", SQUARE, "--z", "3", "--step", "1")
     assert payload["rule_of_thumb"]["applies"] is False and payload["slices"][0]["equilibrium"]["rule_of_thumb"] is None
+
+
+class _Terminal(io.StringIO):
+    """A text stream that says it is a terminal (what an operator's shell gives the command)."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def test_workspace_progress_bar_only_on_a_terminal(capsys, monkeypatch) -> None:
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    assert run(["workspace", PAPER, "--z", "0", "3", "--step", "2"]) == 0
+    bar = terminal.getvalue()
+    assert bar.count("\r") == 4 and "] 4/4\n" in bar and "[" + "#" * 30 + "]" in bar
+    assert "z = 3 m" in capsys.readouterr().out
 
 
 def test_workspace_tension_overrides_and_margin(capsys) -> None:

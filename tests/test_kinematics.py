@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 from geometry_helpers import sew_points
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from coordinator.kinematics import (
@@ -21,7 +21,7 @@ from coordinator.kinematics import (
 from coordinator.robot import Robot
 from coordinator.statics import equilibrium_feasible
 
-_COORDINATE = st.floats(-30.0, 30.0, allow_nan=False)
+_FRACTION = st.floats(0.15, 0.85)  # of the pulleys' bounding box: mostly inside the workspace
 _HEIGHT = st.floats(-5.0, 8.5, allow_nan=False)
 
 
@@ -35,12 +35,13 @@ def test_inverse_kinematics_is_the_distance_between_real_pulley_and_attachment(p
 
 @pytest.mark.parametrize("fixture", ["paper_robot", "square_robot"])
 @settings(max_examples=40, deadline=None)
-@given(x=_COORDINATE, y=_COORDINATE, z=_HEIGHT)
-def test_round_trip_within_a_nanometre(fixture: str, x: float, y: float, z: float, request) -> None:
+@given(u=_FRACTION, v=_FRACTION, z=_HEIGHT)
+def test_round_trip_within_a_nanometre(fixture: str, u: float, v: float, z: float, request) -> None:
     robot = request.getfixturevalue(fixture)
-    point = np.array([x, y, z])
-    if not equilibrium_feasible(robot, point)[0]:
-        point[:2] = robot.virtual_pulleys_m[:, :2].mean(axis=0) + 0.2 * point[:2]  # pull it into the workspace
+    corners = robot.virtual_pulleys_m[:, :2]
+    low, high = corners.min(axis=0), corners.max(axis=0)
+    point = np.array([low[0] + u * (high[0] - low[0]), low[1] + v * (high[1] - low[1]), z])
+    assume(equilibrium_feasible(robot, point)[0])
     solution = forward_kinematics(robot, inverse_kinematics(robot, point))
     assert np.max(np.abs(solution.position_m[0] - point)) < 1e-9
     assert solution.residual_m[0] < 1e-9
