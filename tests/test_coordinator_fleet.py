@@ -280,3 +280,14 @@ def test_moves_complete_and_a_stop_ends_on_the_path(following_rig: Rig, capsys, 
     assert off_path_m < 5e-3  # every truck ramped from the same instant: at rest on the path ...
     assert 0.4 < fraction < 1.0  # ... part of the way along it
     assert all(not peer.playback_errors for peer in rig.peers.values())
+
+
+@pytest.mark.timeout(90)
+def test_sigterm_pulls_authority_in_then_exits_zero(rig: Rig):
+    rig.wait_ready()
+    reply = rig.start_move()
+    assert rig.service.stop() == 0
+    for name, peer in rig.peers.items():
+        grant = pulled_in(peer, reply.move_id)
+        assert grant is not None, name
+        assert grant == peer.commands(p.Authority)[-1].body  # the last word: authority ends
