@@ -130,8 +130,8 @@ def template_pole_height_m(template: Robot) -> float:
 
 
 def template_crossbar_length_m(template: Robot) -> float:
-    """The template's pulley spacing (mean over its pairs): the default crossbar length."""
-    return float(np.mean(np.linalg.norm(template.pulleys_m[:, 1] - template.pulleys_m[:, 0], axis=1)))
+    """The template's pulley spacing (mean over its pairs, to the micrometre): the default crossbar length."""
+    return round(float(np.mean(np.linalg.norm(template.pulleys_m[:, 1] - template.pulleys_m[:, 0], axis=1))), 6)
 
 
 def wind_wrenches(force_n: float) -> tuple[Wrench, ...]:

@@ -247,9 +247,9 @@ def _best_partial(evaluator: _Evaluator, seeds: list[np.ndarray], samples: Sampl
     def parking(trucks_m: np.ndarray) -> np.ndarray:
         return np.array([parking_clearance_m(request, trucks_m)])
 
-    scored = [(fraction(candidate), k, candidate) for k, seed in enumerate(seeds)
+    scored = [(fraction(candidate), polygon_perimeter_m(candidate), candidate) for seed in seeds
               for candidate in (_scaled(seed, factor) for factor in PARTIAL_START_SCALES)]
-    scored.sort(key=lambda entry: (-entry[0], entry[1]))
+    scored.sort(key=lambda entry: (-entry[0], entry[1]))  # the most covered, then the smallest
     best_fraction, _, best = scored[0]
     for _, _, start in scored[:LOCAL_SEARCHES]:
         candidate = evaluator.local_search(smooth_fraction, start, parking, max_iterations=300)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from coordinator.deployment import DeploymentRequest, NoParkZone, facing_angles_rad, signed_distance_m
-from coordinator.deployment_report import left_out_statement, sensitivity
+from coordinator.deployment_report import sensitivity
 from coordinator.deployment_search import plan_deployment, rule_of_thumb_trucks_m
 from coordinator.errors import InputError, Refusal
 from coordinator.kinematics import inverse_kinematics
@@ -124,21 +124,6 @@ def test_elongated_site_stretches_the_triangle_and_beats_the_rule_of_thumb(paper
     assert plan.placement.perimeter_m < 0.97 * plan.rule_of_thumb.perimeter_m
     _check_robot_file(plan, request)
     assert np.all(_held(plan.placement.robot, _random_points_m(site.search_area_m, 400, 5.0)))
-
-
-@pytest.mark.timeout(60)
-def test_site_no_placement_can_cover_reports_best_coverage_and_what_is_left_out(paper_robot: Robot) -> None:
-    site = load_site(EXAMPLES / "site-too-large.toml")
-    plan = plan_deployment(_request(site.search_area_m, paper_robot, margin_m=1.0))
-    assert not plan.covered
-    assert 0.1 < plan.coverage.fraction < 0.6
-    assert plan.coverage.uncovered_area_m2 > 0.5 * site.area_m2
-    statement = left_out_statement(plan)
-    assert statement is not None and "not covered" in statement
-    assert any(name in statement for name in plan.coverage.limit_counts)
-    # The reported fraction is what the statics say about the written robot.
-    points = _random_points_m(site.search_area_m, 2000, 5.0)
-    assert np.mean(_held(plan.placement.robot, points)) == pytest.approx(plan.coverage.fraction, abs=0.05)
 
 
 @pytest.mark.timeout(60)

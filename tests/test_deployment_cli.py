@@ -12,8 +12,10 @@ from coordinator.cli.main import run
 from coordinator.deployment_inputs import load_no_park_zones
 from coordinator.deployment_report import plan_text
 from coordinator.errors import InputError
+from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import load_robot
 from coordinator.site import load_site, polygon_contains
+from coordinator.statics import cable_tensions
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 PAPER_SITE = EXAMPLES / "site-paper.toml"
@@ -59,9 +61,23 @@ def test_site_that_cannot_be_covered_exits_3_and_says_what_is_left_out(
     output = tmp_path / "best.toml"
     code, payload = _plan_json(capsys, str(EXAMPLES / "site-too-large.toml"), str(TEMPLATE), "-o", str(output))
     assert code == 3 and payload["status"] == "partial"
-    assert "not covered" in payload["left_out"]
-    assert load_robot(output).name == "too-large-square-planned"
+    coverage = payload["coverage"]
+    assert 0.1 < coverage["fraction"] < 0.6 and coverage["uncovered_area_m2"] > 0.4 * payload["search_area_m2"]
+    assert "not covered" in payload["left_out"] and any(name in payload["left_out"] for name in coverage["limits"])
     assert "LEFT OUT" in plan_text(payload)
+    # The best placement is written, and its coverage is what the statics say about that robot file.
+    robot = load_robot(output)
+    assert robot.name == "too-large-square-planned"
+    site = load_site(EXAMPLES / "site-too-large.toml")
+    rng = np.random.default_rng(3)
+    ground = rng.uniform(site.search_area_m.min(axis=0), site.search_area_m.max(axis=0), size=(3000, 2))
+    ground = ground[polygon_contains(site.search_area_m, ground)]
+    points = np.column_stack([ground, np.full(len(ground), payload["working_height_m"])])
+    held = cable_tensions(robot, points).feasible
+    lengths = inverse_kinematics(robot, points)
+    held &= np.all((lengths >= [pair.min_length_m for pair in robot.pairs])
+                   & (lengths <= [pair.max_length_m for pair in robot.pairs]), axis=1)
+    assert np.mean(held) == pytest.approx(coverage["fraction"], abs=0.05)
 
 
 def _zone_geojson(site_path: Path, polygon_m: np.ndarray, path: Path) -> Path:
