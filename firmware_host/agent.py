@@ -25,7 +25,7 @@ from firmware_host.blackbox import BlackBox
 from firmware_host.canbus import BusUnavailable, open_bus
 from firmware_host.clock import Clock
 from firmware_host.config import TruckConfig, TruckConfigError, load_truck_config
-from firmware_host.control_loop import ControlLoop, ErrorFrameListener
+from firmware_host.control_loop import ControlLoop, ErrorFrameListener, enter_realtime
 from firmware_host.drive import CanNetwork, DriveError, DriveLink
 from firmware_host.executor import MotionRefused, WinchExecutor, WinchStatus
 from firmware_host.keys import KeyFileError
@@ -63,8 +63,22 @@ class TruckAgent:
         self.network.listeners.append(ErrorFrameListener(self.loop))
         if self.blackbox is not None:
             self.network.listeners.append(self.blackbox)
-        self.network.connect()
+        self._connect()
         self._closed = False
+
+    def _connect(self) -> None:
+        """Start the notifier; with a real-time priority its thread gets it too: a best-effort thread
+        holding the GIL while preempted would stall the real-time cycle (priority inversion)."""
+        restore = None
+        if self.config.realtime_priority is not None:
+            restore = os.sched_getscheduler(0), os.sched_getparam(0)
+            if not enter_realtime(self.config.realtime_priority):
+                restore = None
+        try:
+            self.network.connect()
+        finally:
+            if restore is not None:
+                os.sched_setscheduler(0, *restore)
 
     def start(self, boot_timeout_s: float = 2.0) -> None:
         """Boot and configure every drive, restore homing, start the cycle. Raises DriveError."""

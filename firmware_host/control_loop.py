@@ -29,6 +29,17 @@ _SPIN_S = 0.0002  # sleep until this close to the deadline, then yield-spin
 _GIL_SWITCH_S = 0.0002
 
 
+def enter_realtime(priority: int) -> bool:
+    """SCHED_FIFO for the calling thread and the threads it creates from now on (what systemd's
+    CPUSchedulingPolicy=fifo gives a service). Logs and returns False when not permitted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as error:
+        log.warning("no real-time priority %d (%s): running best-effort", priority, error)
+        return False
+    return True
+
+
 @dataclasses.dataclass(frozen=True)
 class CycleStats:
     """Timing of the cycle so far (period errors are |measured period - nominal|)."""
@@ -107,18 +118,9 @@ class ControlLoop:
         except can.CanError as error:
             self.trip_all("bus_error", f"CAN send of 0x{can_id:03X} failed: {error}")
 
-    def _go_realtime(self) -> None:
-        """SCHED_FIFO for this thread (as systemd's CPUSchedulingPolicy=fifo would give the service)."""
-        if self.realtime_priority is None:
-            return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
-        except (OSError, AttributeError) as error:
-            log.warning("control loop: no real-time priority %d (%s); running best-effort",
-                        self.realtime_priority, error)
-
     def _run(self) -> None:
-        self._go_realtime()
+        if self.realtime_priority is not None:
+            enter_realtime(self.realtime_priority)
         deadline = self.clock.now() + self.period_s
         next_heartbeat = deadline
         self._started_s = deadline
