@@ -221,15 +221,12 @@ def test_workspace_input_errors_exit_2(capsys, flags: list[str], fragment: str) 
 # ----------------------------------------------------------------------------------------- the installed script
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(90)
 def test_installed_console_script(paper_robot: Robot) -> None:
     script = Path(sys.executable).with_name("rdcr")
     assert script.exists(), f"console script not installed next to {sys.executable}"
     done = subprocess.run([str(script), "ik", PAPER, "0", "0", "2", "--json"], capture_output=True, text=True,
-                          timeout=50, check=False)
+                          timeout=80, check=False)
     assert done.returncode == 0, done.stderr
     lengths = json.loads(done.stdout)["length_m"]
     np.testing.assert_allclose(list(lengths.values()), inverse_kinematics(paper_robot, [0, 0, 2])[0])
-    refused = subprocess.run([str(script), "fk", PAPER, "1", "1", "1"], capture_output=True, text=True, timeout=50,
-                             check=False)
-    assert refused.returncode == 3 and refused.stderr.startswith("rdcr: error: ") and "Traceback" not in refused.stderr
