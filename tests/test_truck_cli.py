@@ -1,0 +1,56 @@
+"""`rdcr winch ...` and `rdcr-agent` with --hil: exit codes, JSON output, refusals."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from pathlib import Path
+
+import pytest
+from truck_helpers import write_truck_file
+
+from coordinator.cli.main import run
+from firmware_host.agent import main as agent_main
+
+_names = itertools.count()
+
+
+def _file(tmp_path: Path) -> Path:
+    return write_truck_file(tmp_path, "virtual", f"cli-{os.getpid()}-{next(_names)}")
+
+
+def test_status_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(["winch", "status", "--config", str(_file(tmp_path)), "--hil", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    (winch,) = payload["winches"]
+    assert payload["truck"] == "t1" and winch["winch"] == "w1" and winch["brake_engaged"]
+    assert winch["drive_state"] == "SWITCH ON DISABLED" and winch["unhomed_reason"] == "never homed"
+
+
+def test_home_then_jog_by_distance(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = str(_file(tmp_path))
+    assert run(["winch", "home", "--config", path, "--hil", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["homed_length_m"] == pytest.approx(10.0, abs=1e-3)
+    assert run(["winch", "jog", "--config", path, "--hil", "--distance", "0.1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["moved_m"] == pytest.approx(0.1, abs=1e-3)
+    assert out["status"]["brake_engaged"] and out["status"]["mode"] == "off"
+
+
+def test_refusals_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = str(_file(tmp_path))
+    assert run(["winch", "jog", "--config", path, "--hil", "--distance", "5"]) == 3  # beyond the unhomed reach
+    assert "outside the unhomed jog range" in capsys.readouterr().err
+    assert run(["winch", "jog", "--config", path, "--hil", "--speed", "0.1"]) == 2  # needs --distance or --duration
+    assert run(["winch", "status", "--config", path, "--winch", "w9"]) == 2
+    assert "no winch 'w9'" in capsys.readouterr().err
+    assert run(["winch", "status", "--config", str(tmp_path / "none.toml")]) == 2
+
+
+def test_agent_runs_holds_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as done:
+        agent_main(["--config", str(_file(tmp_path)), "--hil", "--duration", "0.5", "--report-period", "0.2"])
+    assert done.value.code == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert lines and lines[-1]["winches"][0]["mode"] == "running"
