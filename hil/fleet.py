@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import selectors
 import signal
@@ -39,6 +40,7 @@ from firmware_host.zenoh_session import free_tcp_endpoint
 from hil.link_proxy import LinkProxy
 
 _GRACE_S = 5.0
+TPDO_SILENCE_S = 0.5
 
 
 @dataclass
@@ -65,6 +67,8 @@ class HilFleet:
     start_position_m: tuple[float, float, float] = (0.0, 0.0, 1.0)
     clock_offsets_s: dict[str, float] = field(default_factory=dict)
     clock_drifts_ppm: dict[str, float] = field(default_factory=dict)
+    cycle_hz: float = 100.0
+    plant_hz: float = 100.0
     processes: dict[str, FleetProcess] = field(default_factory=dict)
     proxies: dict[str, LinkProxy] = field(default_factory=dict)
     endpoint: str = ""
@@ -85,6 +89,15 @@ class HilFleet:
             data.pop("blackbox_dir", None)
             for name, winch in data["winches"].items():
                 winch["eds"] = str((path.parent / winch["eds"]).resolve())
+                # One world process serves every truck's drives on a shared machine: allow it
+                # TPDO_SILENCE_S of silence before the agent calls the drive lost.
+                winch["cycle_hz"] = self.cycle_hz
+                winch["missing_tpdo_cycles"] = max(winch.get("missing_tpdo_cycles", 5),
+                                                   math.ceil(TPDO_SILENCE_S * self.cycle_hz))
+                # ... and a following-error allowance for a world that stalls up to ~0.2 s at speed.
+                following = winch.setdefault("following_error", {})
+                following["base_m"] = max(following.get("base_m", 0.0), 0.03)
+                following["per_speed_s"] = max(following.get("per_speed_s", 0.0), 0.2)
                 if f"{truck}/{name}" in lengths:
                     winch["homing"]["known_length_m"] = lengths[f"{truck}/{name}"]
             out = self.workdir / f"truck-{truck}.toml"
@@ -120,7 +133,8 @@ class HilFleet:
         trucks = self._hil_truck_files()
         self.plant_log_path = self.workdir / "plant.jsonl"
         world_args = [sys.executable, "-m", "hil.site_world", "--robot", str(self.robot_path.resolve()),
-                      "--start", *map(str, self.start_position_m), "--plant-log", str(self.plant_log_path)]
+                      "--start", *map(str, self.start_position_m), "--plant-log", str(self.plant_log_path),
+                      "--plant-hz", str(self.plant_hz)]
         for path in trucks.values():
             world_args += ["--config", str(path)]
         world = self._spawn("world", world_args, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
@@ -140,17 +154,24 @@ class HilFleet:
             path.write_text(tomli_w.dumps(data))
             proxy = LinkProxy(coordinator_port)
             self.proxies[truck] = proxy
-            self._spawn(f"agent-{truck}", [
+            agent = self._spawn(f"agent-{truck}", [
                 sys.executable, "-m", "firmware_host.agent", "--config", str(path), "--connect", proxy.endpoint,
                 "--site", site_name, "--keys", str(self.key_path), "--report-period", "5",
                 "--clock-offset", str(self.clock_offsets_s.get(truck, 0.0)),
                 "--clock-drift-ppm", str(self.clock_drifts_ppm.get(truck, 0.0)),
             ])
-        deadline = time.monotonic() + 2.0
-        while time.monotonic() < deadline:  # fail fast on a process that dies at start
+            # One truck at a time, as crews power them up: boots don't pile onto the shared machine.
+            self._wait_for_log(agent, "joined site", timeout_s)
+
+    def _wait_for_log(self, entry: FleetProcess, text: str, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while text not in entry.log_path.read_text():
             dead = [p for p in self.processes.values() if not p.alive()]
             if dead:
                 raise RuntimeError(f"{dead[0].name} exited at start: {dead[0].log_path.read_text()[-2000:]}")
+            if time.monotonic() > deadline:
+                log = entry.log_path.read_text()[-2000:]
+                raise RuntimeError(f"{entry.name}: no {text!r} within {timeout_s} s: {log}")
             time.sleep(0.05)
 
     def world_request(self, request: dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
@@ -168,25 +189,25 @@ class HilFleet:
             os.killpg(entry.process.pid, sig)
 
     def stop(self) -> None:
-        """End every process: SIGTERM, then SIGKILL past the grace period; close the proxies."""
-        order = [n for n in self.processes if n.startswith("agent-")] + ["coordinator", "world"]
-        for name in order:
-            if name in self.processes and self.processes[name].alive():
-                self.kill(name, signal.SIGTERM)
-        deadline = time.monotonic() + _GRACE_S
-        for name in order:
-            entry = self.processes.get(name)
-            if entry is None:
-                continue
-            try:
-                entry.process.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                self.kill(name, signal.SIGKILL)
-                entry.process.wait(timeout=5.0)
-            for stream in (entry.process.stdin, entry.process.stdout):
-                if stream is not None:
-                    with contextlib.suppress(OSError):
-                        stream.close()
+        """End every process, agents first (they brake and disable while their drives still run), then
+        the coordinator, then the world: SIGTERM, SIGKILL past the grace period. Close the proxies."""
+        agents = [name for name in self.processes if name.startswith("agent-")]
+        for stage in (agents, ["coordinator"], ["world"]):
+            entries = [self.processes[name] for name in stage if name in self.processes]
+            for entry in entries:
+                if entry.alive():
+                    self.kill(entry.name, signal.SIGTERM)
+            deadline = time.monotonic() + _GRACE_S
+            for entry in entries:
+                try:
+                    entry.process.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.kill(entry.name, signal.SIGKILL)
+                    entry.process.wait(timeout=5.0)
+                for stream in (entry.process.stdin, entry.process.stdout):
+                    if stream is not None:
+                        with contextlib.suppress(OSError):
+                            stream.close()
         for proxy in self.proxies.values():
             proxy.close()
         self.proxies.clear()

@@ -28,6 +28,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "coordinator.cli.deploy",
     "coordinator.cli.fleet",
     "coordinator.cli.winch",
+    "coordinator.cli.demo",
 )
 
 

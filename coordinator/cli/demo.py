@@ -1,0 +1,229 @@
+"""``rdcr demo``: the whole system on the HIL, from power-on to teardown.
+
+The one command that reaches into all three packages (the CLI entry point may): it starts the HIL
+(``hil.fleet``) and drives the coordinator through the same requests as the fleet commands.
+
+Brings up the HIL fleet of the paper's example (world with drives and plant, coordinator, one agent
+process per truck), waits until every truck is present and its clock synchronised, homes every winch at
+the known length, runs a short lawnmower scan through the coordinator (the same requests the `rdcr`
+CLI sends), prints a live status table, then measures the true platform path from the plant against
+the planned one, writes a plot of planned vs actual path and the pair tensions, and tears everything
+down.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from coordinator.cli.fleet import CoordinatorClient, format_status, lawnmower
+from coordinator.cli.main import CommandResult, finite_float
+from coordinator.errors import InputError, Refusal
+from coordinator.kinematics import inverse_kinematics
+from coordinator.robot import load_robot
+from coordinator.site import load_site
+from firmware_host import protocol as p
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLES = ROOT / "examples"
+START_M = (0.0, 0.0, 1.0)
+SCAN_AREA_M = np.array([[-4.0, -3.0], [4.0, -3.0], [4.0, 3.0], [-4.0, 3.0]])
+SCAN_HEIGHT_M = 2.0
+SCAN_SPACING_M = 3.0
+START_ATTEMPTS = 3
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """What the demo measured."""
+
+    waypoints_m: np.ndarray
+    duration_s: float
+    deviation_rms_m: float
+    deviation_p99_m: float
+    deviation_max_m: float
+    final_error_m: float
+    plot_path: Path | None
+    workdir: Path
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able summary."""
+        return {
+            "waypoints_m": self.waypoints_m.tolist(), "duration_s": self.duration_s,
+            "path_deviation_mm": {"rms": self.deviation_rms_m * 1e3, "p99": self.deviation_p99_m * 1e3,
+                                  "max": self.deviation_max_m * 1e3},
+            "final_error_mm": self.final_error_m * 1e3,
+            "plot": str(self.plot_path) if self.plot_path else None, "workdir": str(self.workdir),
+        }
+
+
+def distance_to_polyline(points_m: np.ndarray, vertices_m: np.ndarray) -> np.ndarray:
+    """(N,) distance of each point to the nearest segment of the polyline through ``vertices_m``."""
+    best = np.full(len(points_m), np.inf)
+    for a, b in itertools.pairwise(vertices_m):
+        ab = b - a
+        length2 = float(ab @ ab)
+        t = np.zeros(len(points_m)) if length2 == 0 else np.clip((points_m - a) @ ab / length2, 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(points_m - (a + t[:, None] * ab), axis=1))
+    return best
+
+
+def _wait(client: CoordinatorClient, ready: Callable[[dict[str, Any]], bool], timeout_s: float, what: str,
+          show: Callable[[dict[str, Any]], None]) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        status = client.request(p.StatusRequest()).data
+        show(status)
+        if ready(status):
+            return status
+        if time.monotonic() > deadline:
+            raise Refusal(f"demo: {what} did not happen within {timeout_s:.0f} s: "
+                          f"{'; '.join(status.get('not_ready') or []) or 'see the status above'}")
+        time.sleep(0.5)
+
+
+def _all_present(status: dict[str, Any]) -> bool:
+    trucks = status["trucks"]
+    return bool(trucks) and all(t["present"] and t["clock_uncertainty_s"] is not None
+                                and t["clock_uncertainty_s"] < 1e-3 and t["model_ok"] for t in trucks)
+
+
+def _all_homed(status: dict[str, Any]) -> bool:
+    return all(w["homed"] for t in status["trucks"] for w in t["winches"]) and status["estimate"] is not None
+
+
+def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_mps: float = 0.5,
+             show: Callable[[str], None] = print) -> DemoResult:
+    """Run the demo; ``show`` receives the live status text. Every process ends before it returns."""
+    from hil.fleet import HilFleet  # the HIL only for this command
+
+    workdir = Path(workdir or tempfile.mkdtemp(prefix="rdcr-demo-"))
+    robot_path = EXAMPLES / "paper-triangle.toml"
+    robot = load_robot(robot_path)
+    fleet = HilFleet(robot_path, [EXAMPLES / f"truck-{t}.toml" for t in ("t1", "t2", "t3")],
+                     EXAMPLES / "site-paper.toml", workdir, START_M,
+                     clock_offsets_s={"t1": 0.0, "t2": 0.037, "t3": -0.021},
+                     clock_drifts_ppm={"t1": 0.0, "t2": 40.0, "t3": -25.0})
+    last_shown = [0.0]
+
+    def live(status: dict[str, Any]) -> None:
+        if time.monotonic() - last_shown[0] >= (0.5 if sys.stdout.isatty() else 2.0):
+            last_shown[0] = time.monotonic()
+            show(format_status(status))
+
+    with fleet:
+        show(f"HIL fleet up: world, coordinator at {fleet.endpoint}, agents t1 t2 t3 (logs in {workdir})")
+        site_name = load_site(EXAMPLES / "site-paper.toml").name
+        with CoordinatorClient(fleet.endpoint, site_name, timeout_s=20.0, sender="rdcr-demo") as client:
+            _wait(client, _all_present, 60.0, "every truck present with its clock synchronised", live)
+            start_lengths = inverse_kinematics(robot, np.asarray(START_M))[0]
+            for pair, length_m in zip(robot.pairs, start_lengths, strict=True):
+                reply = client.request(p.HomeRequest(pair.truck, pair.winch, float(length_m)))
+                if not reply.ok:
+                    raise Refusal(f"demo: homing {pair.key} refused: {reply.message}")
+            _wait(client, _all_homed, 60.0, "homing of every winch", live)
+            path = lawnmower(SCAN_AREA_M, SCAN_HEIGHT_M, SCAN_SPACING_M)
+            waypoints = np.array([START_M, *path, START_M])
+            show(f"scanning {len(path)} waypoints at {SCAN_HEIGHT_M} m, {speed_mps} m/s")
+            log_start = fleet.plant_log_path.stat().st_size
+            request = p.PathRequest([tuple(map(float, w)) for w in waypoints[1:]], speed_mps)
+            for attempt in range(1, START_ATTEMPTS + 1):
+                _wait(client, lambda status: status["ready"], 60.0, "the fleet ready to move", live)
+                reply = client.request(request)
+                if reply.ok:
+                    break
+                # A refusal for timing (clock uncertainty, a slow start on a busy machine) may pass later.
+                show(f"scan refused (attempt {attempt} of {START_ATTEMPTS}): {reply.message}")
+            else:
+                raise Refusal(f"demo: scan refused: {reply.message}")
+            began = time.monotonic()
+            move_id = reply.move_id
+
+            def done(status: dict[str, Any]) -> bool:
+                move = status["move"]
+                if move is None or move["move_id"] != move_id:
+                    return False
+                if move["state"] in ("stopped", "failed"):
+                    raise Refusal(f"demo: the scan ended {move['state']}: {move['reason']}")
+                return move["state"] == "done"
+
+            _wait(client, done, 300.0, "the scan", live)
+            duration_s = time.monotonic() - began
+            show(format_status(client.request(p.StatusRequest()).data))
+        records = _plant_records(fleet.plant_log_path, log_start)
+    positions = np.array([r["position_m"] for r in records])
+    deviation = distance_to_polyline(positions, waypoints)
+    tensions = np.array([r["tension_n"] for r in records])
+    times = np.array([r["t_s"] for r in records]) - records[0]["t_s"]
+    if plot_path is not None:
+        write_plot(plot_path, waypoints, positions, times, tensions, robot.keys)
+    return DemoResult(waypoints, duration_s, float(np.sqrt(np.mean(deviation**2))),
+                      float(np.percentile(deviation, 99)), float(np.max(deviation)),
+                      float(np.linalg.norm(positions[-1] - waypoints[-1])), plot_path, workdir)
+
+
+def _plant_records(path: Path, offset: int) -> list[dict[str, Any]]:
+    with path.open() as file:
+        file.seek(offset)
+        return [json.loads(line) for line in file if line.endswith("\n")]
+
+
+def write_plot(path: Path, waypoints_m: np.ndarray, positions_m: np.ndarray, times_s: np.ndarray,
+               tensions_n: np.ndarray, keys: list[str]) -> None:
+    """Planned vs actual path (top view and height) and pair tensions over time, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, (top, height, tension) = plt.subplots(1, 3, figsize=(15, 4.5))
+    top.plot(waypoints_m[:, 0], waypoints_m[:, 1], "k--", lw=1, label="planned")
+    top.plot(positions_m[:, 0], positions_m[:, 1], "C0", lw=1.5, label="actual (plant)")
+    top.set(xlabel="x (m)", ylabel="y (m)", title="path, top view", aspect="equal")
+    top.legend()
+    deviation_mm = distance_to_polyline(positions_m, waypoints_m) * 1e3
+    height.plot(times_s, positions_m[:, 2], "C0", label="z (m)")
+    height.set(xlabel="time (s)", ylabel="z (m)", title="height and path deviation")
+    twin = height.twinx()
+    twin.plot(times_s, deviation_mm, "C3", lw=0.8, label="deviation (mm)")
+    twin.set_ylabel("deviation from planned path (mm)")
+    for index, key in enumerate(keys):
+        tension.plot(times_s, tensions_n[:, index], label=key)
+    tension.set(xlabel="time (s)", ylabel="pair tension (N)", title="pair tensions")
+    tension.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def _demo(args: argparse.Namespace) -> CommandResult:
+    if args.speed <= 0 or args.speed > 1.0:
+        raise InputError(f"--speed must be within (0, 1] m/s, got {args.speed}")
+    show = (lambda text: None) if args.json else (lambda text: print(text, flush=True))
+    result = run_demo(args.workdir, args.png, args.speed, show)
+    summary = result.summary()
+    deviation = summary["path_deviation_mm"]
+    text = (f"scan done in {result.duration_s:.1f} s; path deviation from the plan (plant): "
+            f"RMS {deviation['rms']:.2f} mm, p99 {deviation['p99']:.2f} mm, max {deviation['max']:.2f} mm; "
+            f"final error {summary['final_error_mm']:.2f} mm"
+            + (f"; plot: {result.plot_path}" if result.plot_path else "") + f"; logs: {result.workdir}")
+    return CommandResult(summary, text)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``rdcr demo``."""
+    demo = subparsers.add_parser("demo", help="run the whole system on the HIL: home, scan, measure, tear down")
+    demo.add_argument("--png", type=Path, default=Path("rdcr-demo.png"), help="plot of planned vs actual path")
+    demo.add_argument("--workdir", type=Path, default=None, help="where logs go (default: a new temp folder)")
+    demo.add_argument("--speed", type=finite_float, default=0.5, help="scan speed, m/s")
+    demo.set_defaults(handler=_demo)
