@@ -141,10 +141,9 @@ class _Evaluator:
         turn = (np.arctan2(offset[:, 1], offset[:, 0]) - self.angles + math.pi) % (2 * math.pi) - math.pi
         return np.concatenate([np.linalg.norm(offset, axis=1), turn])
 
-    def robot(self, trucks_m: np.ndarray, pole_heights_m: np.ndarray | float | None = None) -> Robot:
+    def robot(self, trucks_m: np.ndarray) -> Robot:
         self.count += 1
-        heights = self.request.pole_height_m if pole_heights_m is None else pole_heights_m
-        return place_robot(self.request.template, trucks_m, heights, self.request.crossbar_length_m)
+        return place_robot(self.request.template, trucks_m, self.request.pole_height_m, self.request.crossbar_length_m)
 
     def margins(self, trucks_m: np.ndarray, points_m: np.ndarray) -> np.ndarray:
         return point_margin(self.request, self.robot(trucks_m), points_m)
@@ -191,17 +190,18 @@ class _Evaluator:
         return [seed for k, seed in enumerate(seeds) if not any(np.allclose(seed, other) for other in seeds[:k])]
 
 
+def _scaled(trucks_m: np.ndarray, factor: float) -> np.ndarray:
+    """The truck polygon scaled about its mean."""
+    centre = trucks_m.mean(axis=0)
+    return centre + factor * (trucks_m - centre)
+
+
 def _tighten(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples, steps: int = 12) -> np.ndarray | None:
     """Scale the truck polygon about its mean to the smallest scale still covering (None if none found)."""
-    centre = trucks_m.mean(axis=0)
-
-    def scaled(factor: float) -> np.ndarray:
-        return centre + factor * (trucks_m - centre)
-
     low, high = 0.5, 1.0
     if not evaluator.feasible(trucks_m, samples):
         for grow in (1.1, 1.25, 1.5, 2.0, 3.0):
-            if evaluator.feasible(scaled(grow), samples):
+            if evaluator.feasible(_scaled(trucks_m, grow), samples):
                 low, high = high, grow
                 break
             high = grow
@@ -209,11 +209,11 @@ def _tighten(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples, step
             return None
     for _ in range(steps):
         middle = 0.5 * (low + high)
-        if evaluator.feasible(scaled(middle), samples):
+        if evaluator.feasible(_scaled(trucks_m, middle), samples):
             high = middle
         else:
             low = middle
-    return scaled(high)
+    return _scaled(trucks_m, high)
 
 
 def _shrink_locally(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples) -> np.ndarray:
@@ -224,11 +224,6 @@ def _shrink_locally(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Sample
                          float(evaluator.margins(trucks, samples.check_m).min()) * LENGTH_MARGIN_SCALE_M])
 
     return evaluator.local_search(polygon_perimeter_m, trucks_m, constraint, max_iterations=400)
-
-
-def _scaled(trucks_m: np.ndarray, factor: float) -> np.ndarray:
-    centre = trucks_m.mean(axis=0)
-    return centre + factor * (trucks_m - centre)
 
 
 def _best_partial(evaluator: _Evaluator, seeds: list[np.ndarray], samples: Samples) -> np.ndarray:
@@ -263,9 +258,8 @@ def _legal_seeds(evaluator: _Evaluator, seeds: list[np.ndarray]) -> list[np.ndar
     along its ray, or turned either way, in small steps until it is clear. Refusal if none can park."""
     request = evaluator.request
     n = request.pair_count
-    steps = {"out": (np.r_[np.ones(n), np.zeros(n)] * REPAIR_STEP_M),
-             "left": np.r_[np.zeros(n), np.ones(n)] * math.radians(REPAIR_STEP_DEG),
-             "right": -np.r_[np.zeros(n), np.ones(n)] * math.radians(REPAIR_STEP_DEG)}
+    out = np.r_[np.ones(n), np.zeros(n)] * REPAIR_STEP_M
+    turn = np.r_[np.zeros(n), np.ones(n)] * math.radians(REPAIR_STEP_DEG)
     low, high = np.array(evaluator.bounds()).T
     legal = []
     for seed in seeds:
@@ -273,7 +267,7 @@ def _legal_seeds(evaluator: _Evaluator, seeds: list[np.ndarray]) -> list[np.ndar
         if not illegal.any():
             legal.append(seed)
             continue
-        for step in steps.values():
+        for step in (out, turn, -turn):
             x = evaluator.parameters(seed)
             moving = np.r_[illegal, illegal]
             while np.any(truck_clearances_m(request, evaluator.trucks(x))[illegal] < 0):
@@ -311,8 +305,10 @@ def plan_deployment(request: DeploymentRequest, name: str | None = None) -> Depl
     best: np.ndarray | None = None
     for _, origin, covers in ranked[:LOCAL_SEARCHES]:
         # The local search may end a hair outside its constraints: tightening on the fine samples settles it.
-        for option in (_shrink_locally(evaluator, origin, coarse), origin) if covers else (
-                _shrink_locally(evaluator, origin, coarse),):
+        options = [_shrink_locally(evaluator, origin, coarse)]
+        if covers:
+            options.append(origin)
+        for option in options:
             candidate = _tighten(evaluator, option, fine)
             if candidate is not None and (best is None or polygon_perimeter_m(candidate) < polygon_perimeter_m(best)):
                 best = candidate
