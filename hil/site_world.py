@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import threading
 import time
 from pathlib import Path
@@ -107,23 +106,11 @@ class SiteWorld:
         self.world.stop()
 
 
-def _serve(site: SiteWorld) -> None:
-    for line in sys.stdin:
-        if not line.strip():
-            continue
-        try:
-            request = json.loads(line)
-            if request.get("query") == "plant":
-                reply: dict[str, Any] = {"ok": True, "plant": site.plant_report()}
-            elif "query" in request:
-                drive = site.world.drive(request["truck"], request["winch"])
-                reply = {"ok": True, "drive": single_world.drive_report(drive)}
-            else:
-                site.world.inject(request["truck"], request["winch"], request["fault"], **request.get("params", {}))
-                reply = {"ok": True}
-        except (KeyError, ValueError, TypeError) as error:
-            reply = {"ok": False, "error": str(error)}
-        print(json.dumps(reply), flush=True)
+def handle_request(site: SiteWorld, request: dict[str, Any]) -> dict[str, Any]:
+    """``{"query": "plant"}`` answered here, drive queries and faults by ``hil.world.handle_request``."""
+    if request.get("query") == "plant":
+        return {"ok": True, "plant": site.plant_report()}
+    return single_world.handle_request(site.world, request)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -142,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
     buses = {truck: {"interface": bus.interface, "channel": bus.channel} for truck, bus in site.buses.items()}
     print(json.dumps({"buses": buses}), flush=True)
     try:
-        _serve(site)
+        single_world.serve_requests(lambda request: handle_request(site, request))
     finally:
         site.stop()
         if log_file is not None:

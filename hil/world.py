@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import json
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from firmware_host import cia402 as od
@@ -99,18 +100,22 @@ def drive_report(drive: EmulatedDrive) -> dict[str, Any]:
             "fault_code": drive.fault_code, "token": int(drive.read(od.POSITION_REFERENCE_TOKEN))}
 
 
-def _serve(world: World) -> None:
+def handle_request(world: World, request: dict[str, Any]) -> dict[str, Any]:
+    """Answer one request: ``{"truck", "winch", "query": "drive"}`` or ``{"truck", "winch", "fault", "params"}``."""
+    truck, winch = request["truck"], request["winch"]
+    if "query" in request:
+        return {"ok": True, "drive": drive_report(world.drive(truck, winch))}
+    world.inject(truck, winch, request["fault"], **request.get("params", {}))
+    return {"ok": True}
+
+
+def serve_requests(handle: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
+    """Answer JSON requests on stdin, one reply line each on stdout, until stdin closes."""
     for line in sys.stdin:
         if not line.strip():
             continue
         try:
-            request = json.loads(line)
-            truck, winch = request["truck"], request["winch"]
-            if "query" in request:
-                reply: dict[str, Any] = {"ok": True, "drive": drive_report(world.drive(truck, winch))}
-            else:
-                world.inject(truck, winch, request["fault"], **request.get("params", {}))
-                reply = {"ok": True}
+            reply = handle(json.loads(line))
         except (KeyError, ValueError, TypeError) as error:
             reply = {"ok": False, "error": str(error)}
         print(json.dumps(reply), flush=True)
@@ -131,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
         buses[config.truck_id] = {"interface": bus.interface, "channel": bus.channel}
     print(json.dumps({"buses": buses}), flush=True)
     try:
-        _serve(world)
+        serve_requests(lambda request: handle_request(world, request))
     finally:
         world.stop()
 
