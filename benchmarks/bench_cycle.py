@@ -5,7 +5,8 @@ For each transport and cycle rate: boot, enable and home one winch, follow a con
 period error (|measured period - nominal|), missed cycles, the worst stall, CAN frames per cycle and
 the bus load they mean at 1 Mbit/s. virtual: agent and drive share one process (and its GIL); slcan:
 the drive runs in the HIL world process behind a pseudo-terminal, as behind a USB-CAN adapter.
-Goal: 250 Hz in-process with p99 period error < 1 ms and < 0.1 % missed cycles.
+Goal: 250 Hz in-process with p99 period error < 1 ms and < 0.1 % missed cycles. With
+--realtime-priority the whole benchmark (emulated drives and world process included) runs SCHED_FIFO.
 
     python -m benchmarks.bench_cycle [--duration S] [--rates 100 250 500] [--transports virtual slcan]
                                      [--realtime-priority N]
@@ -29,6 +30,7 @@ import can
 from benchmarks.common import write_results
 from firmware_host.agent import TruckAgent
 from firmware_host.config import load_truck_config
+from firmware_host.control_loop import enter_realtime
 from firmware_host.setpoints import Setpoint
 from hil.world import World
 
@@ -172,6 +174,8 @@ def main() -> None:
     parser.add_argument("--realtime-priority", type=int, default=None,
                         help="SCHED_FIFO priority of the control thread (the truck file's realtime_priority)")
     args = parser.parse_args()
+    if args.realtime_priority is not None:  # emulated drives too: a real drive is its own hardware
+        enter_realtime(args.realtime_priority)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for transport in args.transports:
