@@ -1,12 +1,12 @@
 """Geometry speed: inverse and forward kinematics and the equilibrium check, each against a naive baseline.
 
-    python -m benchmarks.bench_geometry [--poses 500000] [--loop-poses 20000] [--repeats 3]
+    python -m benchmarks.bench_geometry [--poses 500000] [--loop-poses 20000] [--repeats 5]
 
-Every rate is poses per second, the best of ``--repeats`` runs, measured in this process beside its
-baseline. IK and FK run on poses inside the static-equilibrium workspace; the equilibrium check on
-poses spread over the pulleys' footprint (inside and outside). Python-loop baselines run on
-``--loop-poses`` poses and are scaled to a rate (a loop's cost is linear in its length). Each row
-also checks that the method and its baseline agree.
+Every rate is poses per second, the best of ``--repeats`` runs, measured in this process with its
+baseline runs interleaved (same machine load). IK and FK run on poses inside the static-equilibrium
+workspace; the equilibrium check on poses spread over the pulleys' footprint (inside and outside).
+Python-loop baselines run on ``--loop-poses`` poses and are scaled to a rate (a loop's cost is
+linear in its length). Each row also checks that the method and its baseline agree.
 Goals: equilibrium check >= 5x the batched ``np.linalg.solve`` of the 6x6 balances built with
 ``structure_matrix``; 3-pair FK >= 50x a Python loop of the closed form (in plain floats, the
 fastest per-pose loop; a loop calling ``trilaterate`` per pose is shown too).
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import Row, best_time_s, format_table, write_results
+from benchmarks.common import Row, format_table, interleaved_best_s, write_results
 from coordinator.kinematics import forward_kinematics, inverse_kinematics, trilaterate
 from coordinator.robot import GRAVITY_MPS2, Robot, load_robot
 from coordinator.statics import equilibrium_feasible, structure_matrix
@@ -52,9 +52,9 @@ def _sew_poses(robot: Robot, count: int, seed: int) -> np.ndarray:
     return np.concatenate(found)[:count]
 
 
-def _loop_rate(function: Callable[[int], object], count: int, repeats: int) -> float:
-    """Poses/s of calling ``function(index)`` once per pose for ``count`` poses."""
-    return count / best_time_s(lambda: [function(index) for index in range(count)], repeats)
+def _loop(function: Callable[[int], object], count: int) -> Callable[[], None]:
+    """A baseline run: ``function(index)`` called once per pose for ``count`` poses."""
+    return lambda: [function(index) for index in range(count)]
 
 
 def _scalar_trilaterate(centres: list[list[float]], radii: list[float]) -> tuple[float, float, float]:
@@ -77,8 +77,11 @@ def _scalar_trilaterate(centres: list[list[float]], radii: list[float]) -> tuple
 
 
 def bench_inverse(robot: Robot, poses: np.ndarray, loop_count: int, repeats: int) -> Row:
-    rate = len(poses) / best_time_s(lambda: inverse_kinematics(robot, poses), repeats)
-    base = _loop_rate(lambda k: inverse_kinematics(robot, poses[k]), loop_count, repeats)
+    times = interleaved_best_s({
+        "batched": lambda: inverse_kinematics(robot, poses),
+        "loop": _loop(lambda k: inverse_kinematics(robot, poses[k]), loop_count),
+    }, repeats)
+    rate, base = len(poses) / times["batched"], loop_count / times["loop"]
     looped = np.array([inverse_kinematics(robot, poses[k])[0] for k in range(100)])
     assert np.allclose(looped, inverse_kinematics(robot, poses[:100]), atol=1e-12)
     return Row("inverse kinematics (3 pairs)", "batched", rate, "per-pose call loop", base,
@@ -87,12 +90,16 @@ def bench_inverse(robot: Robot, poses: np.ndarray, loop_count: int, repeats: int
 
 def bench_forward(robot: Robot, inside: np.ndarray, loop_count: int, repeats: int) -> list[Row]:
     lengths = inverse_kinematics(robot, inside)
-    rate = len(lengths) / best_time_s(lambda: forward_kinematics(robot, lengths), repeats)
     error_m = float(np.max(np.abs(forward_kinematics(robot, lengths).position_m - inside)))
     centres = robot.virtual_pulleys_m
-    base = _loop_rate(lambda k: trilaterate(centres, lengths[k]), loop_count, repeats)
     centres_list, lengths_list = centres.tolist(), lengths[:loop_count].tolist()
-    scalar = _loop_rate(lambda k: _scalar_trilaterate(centres_list, lengths_list[k]), loop_count, repeats)
+    times = interleaved_best_s({
+        "batched": lambda: forward_kinematics(robot, lengths),
+        "scalar": _loop(lambda k: _scalar_trilaterate(centres_list, lengths_list[k]), loop_count),
+        "trilaterate": _loop(lambda k: trilaterate(centres, lengths[k]), loop_count),
+    }, repeats)
+    rate = len(lengths) / times["batched"]
+    scalar, base = loop_count / times["scalar"], loop_count / times["trilaterate"]
     scalar_error_m = max(
         float(np.max(np.abs(np.array(_scalar_trilaterate(centres_list, lengths_list[k])) - inside[k])))
         for k in range(100)
@@ -117,9 +124,12 @@ def bench_equilibrium(robot: Robot, poses: np.ndarray, repeats: int) -> list[Row
 
     matrices = structure_matrix(robot, poses)
     stacked_rhs = np.broadcast_to(rhs, (len(poses), 6))[:, :, None]
-    rate = len(poses) / best_time_s(lambda: equilibrium_feasible(robot, poses), repeats)
-    base = len(poses) / best_time_s(baseline, repeats)
-    solve_only = len(poses) / best_time_s(lambda: np.linalg.solve(matrices, stacked_rhs), repeats)
+    times = interleaved_best_s({
+        "closed form": lambda: equilibrium_feasible(robot, poses),
+        "baseline": baseline,
+        "solve only": lambda: np.linalg.solve(matrices, stacked_rhs),
+    }, repeats)
+    rate, base, solve_only = (len(poses) / times[name] for name in ("closed form", "baseline", "solve only"))
     disagree = int(np.sum(baseline() != equilibrium_feasible(robot, poses)))
     share = float(equilibrium_feasible(robot, poses).mean())
     return [
@@ -140,13 +150,19 @@ def bench_four_pairs(robot: Robot, poses: np.ndarray, loop_count: int, repeats: 
     def lp_feasible(k: int) -> bool:
         return linprog(np.zeros(8), A_eq=matrices[k], b_eq=rhs, bounds=[(0, None)] * 8, method="highs").status == 0
 
-    rate = len(poses) / best_time_s(lambda: equilibrium_feasible(robot, poses), repeats)
-    base = _loop_rate(lp_feasible, loop_count, 1)
+    times = interleaved_best_s({
+        "vertices": lambda: equilibrium_feasible(robot, poses),
+        "linprog": _loop(lp_feasible, loop_count),
+    }, 1)
+    rate, base = len(poses) / times["vertices"], loop_count / times["linprog"]
     disagree = sum(lp_feasible(k) != bool(equilibrium_feasible(robot, poses[k])[0]) for k in range(loop_count))
     inside = _sew_poses(robot, len(poses), seed=3)
     lengths = inverse_kinematics(robot, inside)
-    fk_rate = len(lengths) / best_time_s(lambda: forward_kinematics(robot, lengths), repeats)
-    fk_base = _loop_rate(lambda k: forward_kinematics(robot, lengths[k]), loop_count, repeats)
+    times = interleaved_best_s({
+        "batched": lambda: forward_kinematics(robot, lengths),
+        "loop": _loop(lambda k: forward_kinematics(robot, lengths[k]), loop_count),
+    }, repeats)
+    fk_rate, fk_base = len(lengths) / times["batched"], loop_count / times["loop"]
     return [
         Row("equilibrium check (4 pairs)", "QR + null-space vertices", rate, "linprog per pose", base,
             note=f"LP loop on {loop_count:,} poses, scaled; {disagree} disagreements"),
@@ -160,7 +176,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--poses", type=int, default=500_000, help="poses per batched run (default 500,000)")
     parser.add_argument("--loop-poses", type=int, default=20_000, help="poses per Python-loop baseline")
     parser.add_argument("--four-pair-poses", type=int, default=100_000, help="poses for the 4-pair rows")
-    parser.add_argument("--repeats", type=int, default=3, help="runs per measurement; the best counts")
+    parser.add_argument("--repeats", type=int, default=5, help="runs per measurement; the best counts")
     args = parser.parse_args(argv)
     paper = load_robot(EXAMPLES / "paper-triangle.toml")
     square = load_robot(EXAMPLES / "square-4pair.toml")

@@ -14,7 +14,7 @@ import json
 import os
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -57,6 +57,21 @@ def best_time_s(function: Callable[[], Any], repeats: int = 3) -> float:
         start = time.perf_counter()
         function()
         best = min(best, time.perf_counter() - start)
+    return best
+
+
+def interleaved_best_s(functions: Mapping[str, Callable[[], Any]], repeats: int = 3) -> dict[str, float]:
+    """The shortest wall time (s) of each function, calling them in turn ``repeats`` times.
+
+    Interleaving lets a method and its baseline see the same machine load, which keeps their ratio
+    steady on a shared machine even when absolute times drift.
+    """
+    best = dict.fromkeys(functions, float("inf"))
+    for _ in range(repeats):
+        for name, function in functions.items():
+            start = time.perf_counter()
+            function()
+            best[name] = min(best[name], time.perf_counter() - start)
     return best
 
 
