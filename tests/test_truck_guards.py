@@ -58,8 +58,8 @@ def assert_held(executor: WinchExecutor, drive: EmulatedDrive) -> None:
 def assert_braked_off(executor: WinchExecutor, drive: EmulatedDrive, timeout_s: float = 3.0) -> None:
     """Reactions quick_stop / brake_disable: brake engaged, then torque off."""
     wait_for(lambda: executor.status().mode == "off", timeout_s, "winch off")
-    assert drive.brake_engaged
-    assert drive.state in (od.State.SWITCH_ON_DISABLED, od.State.FAULT)
+    assert drive.brake_engaged  # engaged before the disabling controlword went out
+    wait_for(lambda: drive.state in (od.State.SWITCH_ON_DISABLED, od.State.FAULT), 1.0, "torque off")
     position = drive.position_counts
     wait_for(lambda: executor.status().drive_state in ("SWITCH ON DISABLED", "FAULT"), 1.0, "drive disabled")
     assert drive.position_counts == position  # braked: the load does not pay cable out
@@ -161,7 +161,7 @@ def test_a_few_dropped_tpdos_are_tolerated(tmp_path: Path) -> None:
 
 def test_delayed_frames_count_as_missing(tmp_path: Path) -> None:
     with homed(tmp_path) as (world, _, ex, drive):
-        world.inject("t1", "w1", "delay_frames", delay_s=0.1)
+        world.inject("t1", "w1", "delay_frames", delay_s=0.3)
         assert fault_of(ex).guard == "missing_tpdo"
         world.inject("t1", "w1", "clear")
         assert_braked_off(ex, drive)

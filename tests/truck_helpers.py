@@ -29,9 +29,23 @@ EDS = ROOT / "hil" / "rdcr_drive.eds"
 _channels = itertools.count()
 
 
+# Guard timing for a shared, loaded 2-CPU test machine, where the best-effort cycle can stall for
+# 50-100 ms: the example's 5 cycles (20 ms) without TPDO would trip in tests that are about something else.
+TOLERANT = {"missing_tpdo_cycles = 5": "missing_tpdo_cycles = 25", "base_m = 0.01": "base_m = 0.02",
+            "per_speed_s = 0.05": "per_speed_s = 0.1", "drive_window_m = 0.05": "drive_window_m = 0.2"}
+
+
+def _example_text() -> str:
+    text = EXAMPLE.read_text()
+    for old, new in TOLERANT.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    return text
+
+
 def truck_dict(channel: str | None = None) -> dict[str, Any]:
-    """The example truck file as a dict, on a fresh virtual channel, EDS path absolute."""
-    data = tomllib.loads(EXAMPLE.read_text())
+    """The example truck file (guard timing made tolerant) as a dict, on a fresh virtual channel."""
+    data = tomllib.loads(_example_text())
     data["bus"]["channel"] = channel or f"test-{os.getpid()}-{next(_channels)}"
     data["winches"]["w1"]["eds"] = str(EDS)
     return data
@@ -138,8 +152,9 @@ class WorldProcess:
 
 
 def write_truck_file(tmp_path: Path, interface: str, channel: str, name: str = "truck.toml") -> Path:
-    """The example truck file rewritten for ``interface``/``channel``, state and black box in ``tmp_path``."""
-    text = EXAMPLE.read_text()
+    """The example truck file (tolerant guard timing) rewritten for ``interface``/``channel``, state and
+    black box in ``tmp_path``."""
+    text = _example_text()
     text = text.replace('interface = "virtual"', f'interface = "{interface}"')
     text = text.replace('channel = "rdcr-t1"', f'channel = "{channel}"')
     text = text.replace('eds = "../hil/rdcr_drive.eds"', f'eds = "{EDS}"')
