@@ -29,10 +29,11 @@ EDS = ROOT / "hil" / "rdcr_drive.eds"
 _channels = itertools.count()
 
 
-# Guard timing for a shared, loaded 2-CPU test machine, where the best-effort cycle can stall for
-# 50-100 ms: the example's 5 cycles (20 ms) without TPDO would trip in tests that are about something else.
+# Guard timing for a shared, loaded 2-CPU test machine, where the best-effort cycle stalls for 50-200 ms
+# (load average 10 seen): the example's 20 ms without TPDO, or 1 cm + 50 ms of following error, would trip
+# in tests that are about something else. The guards' own tests still trip them on purpose.
 TOLERANT = {"missing_tpdo_cycles = 5": "missing_tpdo_cycles = 25", "base_m = 0.01": "base_m = 0.02",
-            "per_speed_s = 0.05": "per_speed_s = 0.1", "drive_window_m = 0.05": "drive_window_m = 0.2"}
+            "per_speed_s = 0.05": "per_speed_s = 0.3", "drive_window_m = 0.05": "drive_window_m = 0.3"}
 
 
 def _example_text() -> str:
