@@ -136,7 +136,7 @@ def test_move_follows_the_straight_path_and_arrives(truck_side):
         worst = max(worst, truck_side.deviation_m(START, target))
         time.sleep(0.02)
     final = np.asarray(truck_side.world.plant_report()["position_m"])
-    assert np.linalg.norm(final - target) < 3e-3, final
+    assert np.linalg.norm(final - target) < 3e-3, (final, truck_side.faults)
     assert worst < 2e-2
     assert not [f for f in truck_side.faults if f.active]
     assert all(link.verifier.counts[p.Reason.ACCEPTED] > 0 for link in truck_side.links.values())
@@ -153,7 +153,7 @@ def test_lapsed_authority_stops_every_truck_on_the_path(truck_side):
         time.sleep(0.02)
     final = np.asarray(truck_side.world.plant_report()["position_m"])
     travelled = (final - START) @ (target - START) / np.linalg.norm(target - START)
-    assert 0.2 < travelled < 1.9, travelled  # stopped part way, not at the target
+    assert 0.2 < travelled < 1.9, (travelled, truck_side.faults)  # stopped part way, not at the target
     # On the path: a truck stopping on its own would pull the platform tens of centimetres off the line.
     # (The millimetre accuracy goal is measured by benchmarks/bench_fleet.py on a quiet machine.)
     assert worst < 2e-2
