@@ -27,13 +27,14 @@ from typing import Any
 import msgspec
 import zenoh
 
-from coordinator.clocksync import ClockPoller
+from coordinator.clocksync import ClockEstimate, ClockPoller
 from firmware_host import protocol as p
 from firmware_host.keys import Keyring
 
 log = logging.getLogger(__name__)
 
 DEFAULT_STALE_PERIODS = 3.0
+ESTIMATE_REUSE_S = 0.05  # a clock estimate (offset, drift) is reused this long: each one is a line fit
 DEFAULT_TELEMETRY_MAX_AGE_S = 0.4  # 10 periods of the agents' 25 Hz telemetry
 SENDER = "coordinator"
 
@@ -131,6 +132,7 @@ class FleetLink:
         self._send_lock = threading.Lock()  # pack + put in one step: a truck must see increasing seq numbers
         self._trucks = {name: TruckState(p.check_name(name, "truck")) for name in trucks}
         self._ignored: set[str] = set()
+        self._estimates: dict[str, tuple[float, ClockEstimate | None]] = {}  # truck -> (when computed, estimate)
         self.clocks = ClockPoller(session, self.site, (), p.Outbox(SENDER, clock=clock), clock=clock)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []
@@ -188,7 +190,7 @@ class FleetLink:
                 reason = f"silent for {now - last_news:.2f} s (more than {limit_s:.2f} s)"
             else:
                 reason = ""
-            estimate = self.clocks.estimate(name)
+            estimate = self.clock_estimate(name)
             return TruckView(
                 name=name,
                 present=not reason,
@@ -205,9 +207,21 @@ class FleetLink:
         """Snapshots of every tracked truck, in site order."""
         return [self.view(name) for name in self._trucks]
 
-    def to_truck_s(self, truck: str, t_s: float) -> float:
-        """Coordinator-clock time ``t_s`` in ``truck``'s clock; Refusal-worthy RuntimeError if unsynchronised."""
+    def clock_estimate(self, truck: str) -> ClockEstimate | None:
+        """``truck``'s clock estimate (None before clock sync), recomputed at most every ESTIMATE_REUSE_S."""
+        now = self.clock()
+        with self._lock:
+            cached = self._estimates.get(truck)
+        if cached is not None and now - cached[0] < ESTIMATE_REUSE_S:
+            return cached[1]
         estimate = self.clocks.estimate(truck)
+        with self._lock:
+            self._estimates[truck] = (now, estimate)
+        return estimate
+
+    def to_truck_s(self, truck: str, t_s: float) -> float:
+        """Coordinator-clock time ``t_s`` in ``truck``'s clock; RuntimeError if its clock is not synchronised."""
+        estimate = self.clock_estimate(truck)
         if estimate is None:
             raise RuntimeError(f"truck {truck}: clock not synchronised")
         return estimate.to_truck_s(t_s)
@@ -264,6 +278,7 @@ class FleetLink:
                 self.clocks.add_truck(state.name)
             else:
                 self.clocks.remove_truck(state.name)  # a returning agent restarts its clock: a fresh estimate
+                self._estimates.pop(state.name, None)
                 state.model_sent_s = None
         log.info("truck %s %s", state.name, "appeared" if alive else "disappeared")
         if was_alive and not alive and self._on_truck_lost is not None:

@@ -15,9 +15,10 @@ The protocol's semantics (``firmware_host.playback`` implements the truck side):
 - A stop (operator, fault, lost truck, stale telemetry, snag) *pulls in* authority:
   ``Authority(until = min(T_a, now + stop_lead_s))`` to every reachable truck, same ramp, so all trucks
   ramp from the same instant and the end-effector stops on its path.
-- A move is ``done`` once its trajectories have ended and the estimate is within ``arrival_tolerance_m``
-  of the target (``failed`` if it is not within ``settle_timeout_s`` after the end); ``stopped`` once a
-  pulled-in or lapsed authority's ramp is over.
+- A move is ``done`` once every truck has finished it (its last authority's ramp is over: a truck refuses
+  the next move's chunks before) and the estimate is within ``arrival_tolerance_m`` of the target
+  (``failed`` if it is not within ``settle_timeout_s`` after that); ``stopped`` once a pulled-in or
+  lapsed authority's ramp is over.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ class MotionConfig:
     samples_per_chunk: int = 50
     arrival_tolerance_m: float = 0.02
     settle_timeout_s: float = 2.0
+    finish_margin_s: float = 0.05  # past T_a + ramp_s: clock error and a control cycle
 
     def __post_init__(self) -> None:
         if not 0 < self.start_margin_s < self.lead_s < self.authority_horizon_s:
@@ -183,7 +185,7 @@ class MoveRunner:
             try:
                 for truck in trucks:
                     self.fleet.send(truck, SetModel(plan.robot_hash))
-                self._stream(move, start_s + self.config.authority_horizon_s)
+                self._stream(move, start_s + self.config.authority_horizon_s, ahead_s=0.0)  # the rest once running
             except (RuntimeError, KeyError) as error:
                 self._abort(move, f"could not send its first chunks: {error}")
             now = self.clock()
@@ -205,9 +207,10 @@ class MoveRunner:
         self._end(move, FAILED, f"not started: {reason}", self.clock())
         raise Refusal(f"move {move.move_id} not started: {reason}")
 
-    def _stream(self, move: Move, authority_s: float) -> None:
-        """Send chunks until the samples reach past ``authority_s + ramp/2 + stream_ahead_s``."""
-        needed_s = authority_s + ramp_extent_s(move.ramp_s) + self.config.stream_ahead_s
+    def _stream(self, move: Move, authority_s: float, ahead_s: float | None = None) -> None:
+        """Send chunks until the samples reach past ``authority_s + ramp/2 + ahead_s`` (default stream_ahead_s)."""
+        ahead_s = self.config.stream_ahead_s if ahead_s is None else ahead_s
+        needed_s = authority_s + ramp_extent_s(move.ramp_s) + ahead_s
         while not move.all_streamed() and move.streamed_end_s() < needed_s:
             for key, chunks in move.chunks.items():
                 self.fleet.send(key.split("/", 1)[0], chunks[move.sent_chunks])
@@ -252,24 +255,32 @@ class MoveRunner:
                 elif now - self._last_grant_s >= self.config.authority_period_s:
                     self._stream(move, now + self.config.authority_horizon_s)
                     self._grant(move, now)
-            if move.state == STOPPING and move.authority_s is not None and now >= move.authority_s + move.ramp_s:
+            finish_s = move.authority_s + move.ramp_s + self.config.finish_margin_s if move.authority_s else now
+            if move.state == STOPPING and now >= finish_s:
                 move.state = STOPPED
 
     def check_arrival(self, position_m: np.ndarray | None) -> None:
-        """Mark a running move done (or failed) once its trajectories ended, from the estimated position."""
+        """Mark a running move done (or failed) from the estimated position, once every truck has finished it.
+
+        A truck's playback is over only when its last authority's ramp is (T_a + ramp_s, the samples past the
+        motion are at rest): before that it would refuse the next move's trajectory.
+        """
         with self._lock:
             move = self._move
             now = self.clock()
-            if move is None or move.state != RUNNING or now < move.end_s:
+            if move is None or move.state != RUNNING or move.authority_s is None:
+                return
+            finish_s = max(move.end_s, move.authority_s + move.ramp_s) + self.config.finish_margin_s
+            if now < finish_s:
                 return
             miss_m = np.inf if position_m is None else float(np.linalg.norm(position_m - move.target_m))
             if miss_m <= self.config.arrival_tolerance_m:
                 move.state, move.ended_s = DONE, now
                 move.reason = f"arrived within {miss_m * 1e3:.0f} mm of the target"
-            elif now > move.end_s + self.config.settle_timeout_s:
+            elif now > finish_s + self.config.settle_timeout_s:
                 where = "no position estimate" if position_m is None else f"{miss_m:.3f} m from the target"
                 move.state, move.ended_s = FAILED, now
-                move.reason = f"trajectory ended {self.config.settle_timeout_s} s ago but the end-effector is {where}"
+                move.reason = f"trajectory ended {now - move.end_s:.1f} s ago but the end-effector is {where}"
             if move.state != RUNNING:
                 log.info("move %s %s: %s", move.move_id, move.state, move.reason)
 

@@ -166,6 +166,9 @@ class TruckPeer:
             if isinstance(body, p.TrajectoryChunk):
                 playback = self.playbacks.get(body.winch)
                 if playback is None or playback.move_id != body.move_id:
+                    if playback is not None and not playback.finished(now_s):  # the truck's own rule
+                        raise PlaybackError(f"move {body.move_id}: winch {body.winch} is still running move "
+                                            f"{playback.move_id}")
                     playback = self.playbacks[body.winch] = TrajectoryPlayback(body.move_id, body.winch,
                                                                                body.robot_hash)
                 playback.add_chunk(body.t0_s, body.step_s, body.lengths_m, body.rates_mps, body.final)
