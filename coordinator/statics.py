@@ -37,6 +37,7 @@ _TOLERANCE_N = 1e-6
 # Poses per block in the vectorized loops: keeps temporaries in cache.
 _CHUNK_POSES = 8192
 _VERTEX_CHUNK_POSES = 512
+_REDUNDANT_CHUNK_POSES = 16384  # 4 pairs: bounds the memory of the (N, 6, 8) matrices and their QR
 # A 4-pair structure matrix whose smallest QR pivot is below this fraction of its largest is singular.
 _SINGULAR_PIVOT_RATIO = 1e-9
 
@@ -257,16 +258,20 @@ def _redundant_distribution(
 def _redundant_tensions(
     robot: Robot, points: np.ndarray, wrench: Wrench, bounds_n: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    tensions, fits, feasible, matrix = _redundant_distribution(robot, points, wrench, bounds_n)
     force, moment = _applied_wrench(robot, wrench)
     rhs = np.concatenate([force, moment])
     lower, upper = np.repeat(bounds_n[:, 0], 2), np.repeat(bounds_n[:, 1], 2)
-    for index in np.flatnonzero(feasible & ~fits):
-        exact = _linear_program_tensions(matrix[index], rhs, lower, upper)
-        if exact is None:
-            feasible[index] = False
-        else:
-            tensions[index] = exact
+    tensions, feasible = np.empty((len(points), 2 * robot.pair_count)), np.empty(len(points), dtype=bool)
+    for start in range(0, len(points), _REDUNDANT_CHUNK_POSES):
+        block = slice(start, start + _REDUNDANT_CHUNK_POSES)
+        block_tensions, fits, block_feasible, matrix = _redundant_distribution(robot, points[block], wrench, bounds_n)
+        for index in np.flatnonzero(block_feasible & ~fits):
+            exact = _linear_program_tensions(matrix[index], rhs, lower, upper)
+            if exact is None:
+                block_feasible[index] = False
+            else:
+                block_tensions[index] = exact
+        tensions[block], feasible[block] = block_tensions, block_feasible
     return tensions.reshape(len(points), robot.pair_count, 2), feasible
 
 
@@ -299,7 +304,11 @@ def _feasible(robot: Robot, points: np.ndarray, wrench: Wrench, bounds: np.ndarr
     """(N,) whether some tensions in the window balance gravity and ``wrench`` (no tensions computed)."""
     if robot.pair_count == 3:
         return _three_pair_feasible(robot, points, wrench, bounds)
-    return _redundant_distribution(robot, points, wrench, bounds)[2]
+    feasible = np.empty(len(points), dtype=bool)
+    for start in range(0, len(points), _REDUNDANT_CHUNK_POSES):
+        block = slice(start, start + _REDUNDANT_CHUNK_POSES)
+        feasible[block] = _redundant_distribution(robot, points[block], wrench, bounds)[2]
+    return feasible
 
 
 def wrench_feasible(

@@ -74,7 +74,14 @@ def test_ik_refuses_a_point_above_the_pulleys(capsys) -> None:
 
 def test_ik_refuses_a_point_outside_the_length_limits(capsys) -> None:
     message = _error(capsys, 3, "ik", PAPER, "70", "0", "3")
-    assert "pair t1/w1" in message and "outside its limits [1.0, 80.0] m" in message
+    assert "pair t1/w1, longer than its max_length_m 80 m" in message
+
+
+def test_ik_refuses_a_point_closer_than_the_minimum_length(capsys, tmp_path: Path) -> None:
+    path = tmp_path / "robot.toml"
+    path.write_text(Path(PAPER).read_text().replace("min_length_m = 1.0", "min_length_m = 27.0"))
+    message = _error(capsys, 3, "ik", str(path), "0", "10", "5")  # 18.7 m from t3's pulley
+    assert "pair t3/w1, shorter than its min_length_m 27 m" in message
 
 
 @pytest.mark.parametrize(

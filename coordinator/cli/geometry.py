@@ -64,9 +64,12 @@ def _inverse(args: argparse.Namespace) -> CommandResult:
     margins = length_margins_m(robot, lengths)[0]
     for pair, length, margin in zip(robot.pairs, lengths, margins, strict=True):
         if margin < 0:
+            too_long = pair.max_length_m is not None and length > pair.max_length_m
+            limit = f"longer than its max_length_m {pair.max_length_m:g}" if too_long else (
+                f"shorter than its min_length_m {pair.min_length_m:g}")
             raise Refusal(
                 f"({position[0]:g}, {position[1]:g}, {position[2]:g}) m needs {length:.3f} m of pair {pair.key}, "
-                f"outside its limits [{pair.min_length_m}, {pair.max_length_m}] m"
+                f"{limit} m"
             )
     payload: dict[str, Any] = {"position_m": position.tolist(), "length_m": _keyed(robot, lengths)}
     lines = [f"{key}: {length:.4f} m" for key, length in zip(robot.keys, lengths, strict=True)]
