@@ -2,29 +2,51 @@
 
 from __future__ import annotations
 
+import logging
+import threading
 import time
 from pathlib import Path
 
 import can
 
+log = logging.getLogger(__name__)
+
 
 class BlackBox(can.Listener):
-    """A python-can listener writing every frame to ``<dir>/<prefix>-<start>_NN.blf``, rotated by size."""
+    """Writes every frame to ``<dir>/<prefix>-<start>.blf``, rotated by size (``..._NN.blf``).
+
+    Received frames come from the notifier thread, sent ones from the cycle and SDO threads: one lock
+    serialises them. A recorder failure is logged once and ends the recording, never the control."""
 
     def __init__(self, directory: Path, prefix: str, max_bytes: int) -> None:
         directory.mkdir(parents=True, exist_ok=True)
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
         self.base_path = directory / f"{prefix}-{stamp}.blf"
-        self._logger = can.SizedRotatingLogger(str(self.base_path), max_bytes=max_bytes)
+        self._logger: can.SizedRotatingLogger | None = can.SizedRotatingLogger(str(self.base_path),
+                                                                               max_bytes=max_bytes)
+        self._lock = threading.Lock()
+
+    def _write(self, msg: can.Message) -> None:
+        with self._lock:
+            if self._logger is None:
+                return
+            try:
+                self._logger.on_message_received(msg)
+            except (OSError, ValueError) as error:
+                log.error("black box %s stopped: %s", self.base_path, error)
+                self._logger = None
 
     def on_message_received(self, msg: can.Message) -> None:
-        self._logger.on_message_received(msg)
+        self._write(msg)
 
     def record_sent(self, msg: can.Message) -> None:
         """Log a frame this agent sent (the bus does not echo own frames)."""
         msg.timestamp = time.time()
         msg.is_rx = False
-        self._logger.on_message_received(msg)
+        self._write(msg)
 
     def stop(self) -> None:
-        self._logger.stop()
+        with self._lock:
+            if self._logger is not None:
+                self._logger.stop()
+                self._logger = None

@@ -165,12 +165,12 @@ def test_jog_dead_man_stops_without_refresh(tmp_path: Path) -> None:
         assert executor.status().fault is None
 
 
-def test_black_box_records_the_session(tmp_path: Path) -> None:
-    config = make_config(tmp_path)
+def test_black_box_records_the_session_rotated(tmp_path: Path) -> None:
+    config = make_config(tmp_path, mutate=lambda d: d.update(blackbox_max_bytes=10_000))
     with hil_truck(config) as (_, agent):
         agent.executor("w1").jog_by(0.05)
         wait_for(agent.executor("w1").settled, 2.0, "jog")
+        wait_for(lambda: len(list((tmp_path / "blackbox").glob("t1-*.blf"))) > 2, 10.0, "rotation")
     files = list((tmp_path / "blackbox").glob("t1-*.blf"))
-    assert files
     ids = {msg.arbitration_id for path in files for msg in can.BLFReader(str(path))}
     assert {0x000, 0x080, 0x181, 0x201, 0x601, 0x581, 0x701, 0x77F} <= ids
