@@ -540,6 +540,8 @@ class Coordinator:
                 "clock_offset_s": view.clock_offset_s, "clock_uncertainty_s": view.clock_uncertainty_s,
                 "telemetry_age_s": view.telemetry_age_s,
                 "robot_hash": view.presence.robot_hash if view.presence else "",
+                "limits": {limits.winch: p.to_builtins(limits) for limits in view.presence.winches}
+                if view.presence else {},
                 "model_ok": bool(view.presence) and view.presence.robot_hash == self.robot_hash,
                 "winches": winches, "faults": [record.describe() for record in view.faults],
             })

@@ -107,9 +107,9 @@ class Received:
         return self.message.body
 
 
-def generous_limits(winch: str) -> p.WinchLimits:
-    """Winch limits that never bind in these tests."""
-    return p.WinchLimits(winch, min_length_m=0.5, max_length_m=90.0, max_speed_mps=3.0, max_accel_mps2=3.0,
+def generous_limits(winch: str, max_speed_mps: float = 3.0) -> p.WinchLimits:
+    """Winch limits that do not bind in these tests (unless ``max_speed_mps`` is lowered)."""
+    return p.WinchLimits(winch, min_length_m=0.5, max_length_m=90.0, max_speed_mps=max_speed_mps, max_accel_mps2=3.0,
                          min_tension_n=0.0, max_tension_n=4000.0)
 
 
@@ -126,6 +126,7 @@ class TruckPeer:
         self.telemetry_period_s = telemetry_period_s
         self.homed = homed
         self.tension_scale: dict[str, float] = {}
+        self.max_speed_mps = 3.0  # advertised in Presence
         self.frozen = threading.Event()  # set: publish nothing (a hung agent whose session stays up)
         pairs = [index for index, pair in enumerate(robot.pairs) if pair.truck == truck]
         lengths = inverse_kinematics(robot, np.array(position_m))[0]
@@ -214,8 +215,9 @@ class TruckPeer:
             self._put("telemetry", p.Telemetry(self.truck, winches, robot_hash=self.robot_hash))
             if self.clock.now() >= next_presence_s:
                 next_presence_s = self.clock.now() + self.heartbeat_period_s
-                self._put("presence", p.Presence(self.truck, [generous_limits(w) for w in self.winches],
-                                                 self.heartbeat_period_s, self.robot_hash, "test-peer"))
+                limits = [generous_limits(winch, self.max_speed_mps) for winch in self.winches]
+                self._put("presence", p.Presence(self.truck, limits, self.heartbeat_period_s, self.robot_hash,
+                                                 "test-peer"))
 
     def close(self) -> None:
         """Stop reporting and close the session (the token vanishes at once, as for a closed agent)."""

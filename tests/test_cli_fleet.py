@@ -54,9 +54,10 @@ def rdcr(capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch, *args: 
 
 @pytest.mark.timeout(90)
 def test_status_and_refused_commands(service: ServiceProcess, capsys, monkeypatch):
-    result = rdcr_process("status", "--once", "--json", "--connect", service.endpoint, "--site", str(SITE_FILE))
-    assert result.returncode == 0, result.stderr
-    status = json.loads(result.stdout)
+    code, out, err = rdcr(capsys, monkeypatch, "status", "--once", "--json", "--connect", service.endpoint,
+                          "--site", str(SITE_FILE))
+    assert code == 0, err
+    status = json.loads(out)
     assert [truck["name"] for truck in status["trucks"]] == ["t1", "t2", "t3"] and not status["ready"]
 
     code, out, _ = rdcr(capsys, monkeypatch, "status", "--once", endpoint=service.endpoint, site=SITE_NAME)
@@ -69,6 +70,13 @@ def test_status_and_refused_commands(service: ServiceProcess, capsys, monkeypatc
     code, _, err = rdcr(capsys, monkeypatch, "jog", "t9/w1", "0.1", "--for", "1", endpoint=service.endpoint,
                         site=SITE_NAME)
     assert code == 2 and "unknown truck 't9'" in err
+
+    code, _, err = rdcr(capsys, monkeypatch, "scan", "--height", "3", "--spacing", "2", "--", "-5,-5", "5,-5", "5,5",
+                        "-5,5", endpoint=service.endpoint, site=SITE_NAME)
+    assert code == 3 and "truck t1 not present" in err  # a valid path request, refused for the fleet
+    code, _, err = rdcr(capsys, monkeypatch, "scan", "site", "--height", "3", "--spacing", "2",
+                        endpoint=service.endpoint, site=SITE_NAME)
+    assert code == 2 and "needs --site" in err
 
     code, out, _ = rdcr(capsys, monkeypatch, "stop", "--json", endpoint=service.endpoint, site=SITE_NAME)
     assert code == 0 and json.loads(out)["message"] == "no move running"

@@ -85,6 +85,9 @@ def pulled_in(peer: TruckPeer, move_id: str | None = None) -> p.Authority | None
 
 @pytest.mark.timeout(90)
 def test_move_streams_signed_chunks_in_truck_clocks_and_stop_pulls_in(rig: Rig):
+    rig.peers["t1"].max_speed_mps = 0.2  # t1's winch is slow: the whole move must slow down for it
+    wait_for(lambda: rig.status()["trucks"][0]["limits"].get("w1", {}).get("max_speed_mps") == 0.2, 10.0,
+             "t1's slow winch in its presence")
     status = rig.wait_ready()
     for truck in status["trucks"]:
         assert truck["model_ok"]
@@ -120,6 +123,8 @@ def test_move_streams_signed_chunks_in_truck_clocks_and_stop_pulls_in(rig: Rig):
             if isinstance(received.body, p.Authority):
                 streamed = [r.body.end_s for r in peer.received[:index] if isinstance(r.body, p.TrajectoryChunk)]
                 assert max(streamed) >= received.body.until_s + ramp_extent_s(received.body.ramp_s)
+    t1_rates = [abs(rate) for r in rig.peers["t1"].commands(p.TrajectoryChunk) for rate in r.body.rates_mps]
+    assert 0.15 < max(t1_rates) <= 0.2 and reply.data["peak_speed_mps"] < 0.5  # planned to the truck's limit
     # One t0 for every truck, whatever its clock offset (1000 s apart).
     assert max(starts.values()) - min(starts.values()) < SAME_INSTANT_S
     ramps = {received.body.ramp_s for peer in rig.peers.values() for received in peer.commands(p.Authority)}

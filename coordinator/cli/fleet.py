@@ -2,7 +2,7 @@
 
     rdcr status [--once]                       live table of trucks, clocks, winches, move, estimate
     rdcr move X Y Z [--speed V] [--accel A] [--wait]
-    rdcr scan AREA... --height H --spacing S [--robot ROBOT.toml] [--speed V] [--wait]
+    rdcr scan --height H --spacing S [--robot ROBOT.toml] [--speed V] [--wait] [--] AREA...
     rdcr stop [--reason TEXT]
     rdcr estop [--reason TEXT]
     rdcr reset [TRUCK[/WINCH]]
@@ -181,7 +181,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     move.set_defaults(handler=_move)
     scan = subparsers.add_parser("scan", parents=[common], help="lawnmower path over an area at one height")
     scan.add_argument("area", metavar="AREA", nargs="+",
-                      help="polygon vertices X,Y (metres), or 'site' for the site file's search area")
+                      help="polygon vertices X,Y (metres; put '--' before them when one starts with '-'), "
+                           "or 'site' for the site file's search area")
     scan.add_argument("--height", type=finite_float, required=True, help="z of the path, metres")
     scan.add_argument("--spacing", type=finite_float, required=True, help="distance between passes, metres")
     scan.add_argument("--robot", help="robot file: keep only the part of the area inside its workspace")
