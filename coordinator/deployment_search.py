@@ -20,7 +20,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from scipy.optimize import NonlinearConstraint, minimize
+from scipy.optimize import NonlinearConstraint, minimize, minimize_scalar
 
 from coordinator.deployment import (
     LENGTH_MARGIN_SCALE_M,
@@ -48,6 +48,8 @@ SEED_RAYS = ((1.0, 0.0), (1.3, 0.0), (1.7, 0.0), (1.3, 25.0), (1.3, -25.0))
 LOCAL_SEARCHES = 3
 # The rule of thumb's triangle turned as a whole by these angles gives more seeds (0: the paper's rule).
 SEED_TURNS_DEG = (0.0, -30.0, -15.0, 15.0, 30.0)
+# Scales searched when tightening a placement (its polygon about its mean).
+TIGHTEN_SCALE_RANGE = (0.4, 3.0)
 # The local search's first step, as a fraction of the area's reach.
 LOCAL_STEP_FRACTION = 0.05
 # Steps in which a seed's truck is moved out of a no-park zone.
@@ -196,20 +198,36 @@ def _scaled(trucks_m: np.ndarray, factor: float) -> np.ndarray:
     return centre + factor * (trucks_m - centre)
 
 
-def _tighten(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples, steps: int = 12) -> np.ndarray | None:
-    """Scale the truck polygon about its mean to the smallest scale still covering (None if none found)."""
-    low, high = 0.5, 1.0
-    if not evaluator.feasible(trucks_m, samples):
-        for grow in (1.1, 1.25, 1.5, 2.0, 3.0):
-            if evaluator.feasible(_scaled(trucks_m, grow), samples):
-                low, high = high, grow
-                break
-            high = grow
-        else:
-            return None
+def _worst_margin(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples) -> float:
+    """The placement's smallest margin: parking clearance (m) or coverage (normalised, in LENGTH_MARGIN_SCALE_M)."""
+    return min(parking_clearance_m(evaluator.request, trucks_m),
+               LENGTH_MARGIN_SCALE_M * float(evaluator.margins(trucks_m, samples.check_m).min()))
+
+
+def _roomiest_scale(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples) -> tuple[float, float]:
+    """The scale of the truck polygon (about its mean) with the largest worst margin, and that margin.
+
+    Scaling up tightens slack cables and moves trucks off the area but lengthens and loads the
+    cables, so the worst margin is unimodal in the scale: Brent's method finds its peak.
+    """
+    best = minimize_scalar(lambda factor: -_worst_margin(evaluator, _scaled(trucks_m, factor), samples),
+                           bounds=TIGHTEN_SCALE_RANGE, method="bounded", options={"xatol": 1e-3})
+    return float(best.x), -float(best.fun)
+
+
+def _tighten(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Samples,
+             roomiest: tuple[float, float] | None = None, steps: int = 10) -> np.ndarray | None:
+    """The truck polygon scaled to the smallest scale that covers (None if none does): bisection below
+    the roomiest scale (``_roomiest_scale``, computed unless given)."""
+    high, room = roomiest or _roomiest_scale(evaluator, trucks_m, samples)
+    if room < 0:
+        return None
+    low = TIGHTEN_SCALE_RANGE[0]
+    if _worst_margin(evaluator, _scaled(trucks_m, low), samples) >= 0:
+        return _scaled(trucks_m, low)
     for _ in range(steps):
         middle = 0.5 * (low + high)
-        if evaluator.feasible(_scaled(trucks_m, middle), samples):
+        if _worst_margin(evaluator, _scaled(trucks_m, middle), samples) >= 0:
             high = middle
         else:
             low = middle
@@ -220,8 +238,9 @@ def _shrink_locally(evaluator: _Evaluator, trucks_m: np.ndarray, samples: Sample
     """From a placement: towards the smallest perimeter with coverage and parking clearance."""
 
     def constraint(trucks: np.ndarray) -> np.ndarray:
-        return np.array([parking_clearance_m(evaluator.request, trucks),
-                         float(evaluator.margins(trucks, samples.check_m).min()) * LENGTH_MARGIN_SCALE_M])
+        # One constraint per truck and per sample: each is smooth where a min over all would have kinks.
+        return np.concatenate([truck_clearances_m(evaluator.request, trucks),
+                               LENGTH_MARGIN_SCALE_M * evaluator.margins(trucks, samples.check_m)])
 
     return evaluator.local_search(polygon_perimeter_m, trucks_m, constraint, max_iterations=400)
 
@@ -293,25 +312,29 @@ def plan_deployment(request: DeploymentRequest, name: str | None = None) -> Depl
     coarse = Samples.of(request, request.optimiser_samples)
     fine = Samples.of(request, request.check_samples)
     seeds = _legal_seeds(evaluator, evaluator.seeds())
-    # Rank the seeds: covering ones (tightened) by perimeter first, then the others by their worst margin.
+    # Rank the seeds: covering ones by their tightened perimeter first, then the others by their margin.
+    # A local search starts from a covering seed at its roomiest scale, away from the constraints' kinks.
     ranked = []
     for seed in seeds:
-        covering = _tighten(evaluator, seed, coarse)
-        if covering is not None:
-            ranked.append(((0, polygon_perimeter_m(covering)), covering, True))
-        else:
-            ranked.append(((1, -float(evaluator.margins(seed, coarse.check_m).min())), seed, False))
+        factor, room = roomiest = _roomiest_scale(evaluator, seed, coarse)
+        roomy = _scaled(seed, factor)
+        tight = _tighten(evaluator, seed, coarse, roomiest)
+        ranked.append(((0, polygon_perimeter_m(tight)), roomy) if tight is not None else ((1, -room), roomy))
     ranked.sort(key=lambda entry: entry[0])
     best: np.ndarray | None = None
-    for _, origin, covers in ranked[:LOCAL_SEARCHES]:
+    near_misses = []
+    for _, origin in ranked[:LOCAL_SEARCHES]:
         # The local search may end a hair outside its constraints: tightening on the fine samples settles it.
-        options = [_shrink_locally(evaluator, origin, coarse)]
-        if covers:
-            options.append(origin)
-        for option in options:
+        for option in (_shrink_locally(evaluator, origin, coarse), origin):
             candidate = _tighten(evaluator, option, fine)
-            if candidate is not None and (best is None or polygon_perimeter_m(candidate) < polygon_perimeter_m(best)):
+            if candidate is None:
+                near_misses.append(option)
+            elif best is None or polygon_perimeter_m(candidate) < polygon_perimeter_m(best):
                 best = candidate
+    if best is None and near_misses:
+        # Covering on the coarse samples but not on the fine ones (e.g. at the cable-length limit): search
+        # once more on the fine samples.
+        best = _tighten(evaluator, _shrink_locally(evaluator, near_misses[0], fine), fine)
     trucks = best if best is not None else _best_partial(evaluator, seeds, coarse)
     robot = planned_robot(request.template, trucks, request.pole_height_m, request.crossbar_length_m,
                           name or f"{request.template.name}-planned")
