@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import itertools
 import os
 import time
@@ -14,7 +15,7 @@ from canopen.profiles.p402 import BaseNode402
 from truck_helpers import wait_for
 
 from firmware_host import cia402 as od
-from firmware_host.canbus import BusUnavailable
+from firmware_host.canbus import BusUnavailable, open_bus
 from hil.drive import EDS_PATH, DriveHost, EmulatedDrive, MotorParams
 from hil.faults import inject
 from hil.transport import make_link
@@ -154,3 +155,29 @@ def test_socketcan_transport_skips_with_reason() -> None:
     except BusUnavailable as error:
         pytest.skip(str(error))
     link.drive_bus.shutdown()
+
+
+def test_slcan_adapter_on_a_pty_speaks_to_python_can() -> None:
+    link = make_link("slcan", "adapter-test", sleep_after_open_s=0.0)
+    agent = open_bus(link.agent_bus)
+    try:
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:  # the adapter answers while it is read
+            version = pool.submit(agent.get_version, 2.0)
+            while not version.done():
+                link.drive_bus.recv(0.01)
+            assert version.result() == (10, 13)
+        frames = [can.Message(arbitration_id=0x601, data=b"\x40\x41\x60\x00\x00\x00\x00\x00", is_extended_id=False),
+                  can.Message(arbitration_id=0x1ABCDE0, data=b"\x01", is_extended_id=True),
+                  can.Message(arbitration_id=0x701, is_remote_frame=True, dlc=1, is_extended_id=False)]
+        for frame in frames:
+            agent.send(frame)
+            got = wait_for(lambda: link.drive_bus.recv(0.1), 2.0, "frame at the adapter")
+            assert (got.arbitration_id, got.is_extended_id, got.is_remote_frame, bytes(got.data)) == (
+                frame.arbitration_id, frame.is_extended_id, frame.is_remote_frame, bytes(frame.data))
+            link.drive_bus.send(frame)
+            back = wait_for(lambda: agent.recv(0.1), 2.0, "frame at the agent")
+            assert (back.arbitration_id, bytes(back.data), back.is_remote_frame) == (
+                frame.arbitration_id, bytes(frame.data), frame.is_remote_frame)
+    finally:
+        agent.shutdown()
+        link.drive_bus.shutdown()
