@@ -182,6 +182,7 @@ class Coordinator:
         """Stop motion on its path (authority pulled in), wait for the pull-in to take effect, undeclare."""
         move = self.runner.active()
         self.runner.pull_in(reason)
+        self.jogs.stop_all()
         if move is not None and move.authority_s is not None:
             deadline = move.authority_s
             while self.clock() < deadline:
@@ -470,8 +471,8 @@ class Coordinator:
                 self._check_winch(truck, winch)
         elif winch:
             raise InputError("reset: a winch needs its truck")
-        if self.runner.active() is not None:
-            raise Refusal(f"reset refused: move {self.runner.active().move_id} is still active; stop it first")
+        if (move := self.runner.active()) is not None:
+            raise Refusal(f"reset refused: move {move.move_id} is still {move.state}; stop it first")
         trucks = [truck] if truck else self.fleet.truck_names
         failed = self._send_all(p.Reset(winch), trucks)
         self.fleet.clear_faults(truck, winch)
@@ -490,8 +491,8 @@ class Coordinator:
         problems = []
         if self.estop.latched:
             problems.append(f"e-stop latched ({self.estop.reason}); reset first")
-        if self.runner.active() is not None:
-            problems.append(f"move {self.runner.active().move_id} is active")
+        if (move := self.runner.active()) is not None:
+            problems.append(f"move {move.move_id} is {move.state}")
         view = self.fleet.view(truck)
         if not view.present:
             problems.append(f"truck {truck} not present: {view.absent_reason}")
@@ -605,9 +606,6 @@ def main(argv: list[str] | None = None) -> None:
     """Run the service until SIGTERM/SIGINT; exit 0 after stopping motion, 2 on bad input."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
         site, robot = load_site(args.site), load_robot(args.robot)
         keyring = load_keyring(args.keys)
@@ -624,6 +622,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
         session.close()
         sys.exit(2)
+    stop = threading.Event()  # before this, a signal ends the process at once: nothing moves yet
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
     print(f"rdcr-coordinator: ready on {', '.join(args.listen + args.connect)} (site {site.name})", flush=True)
     while not stop.wait(0.5):
         pass

@@ -7,10 +7,11 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from coordinator_helpers import SITE_NAME, ServiceProcess
+from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, ServiceProcess
 
 from coordinator.audit import read_audit_log
 from coordinator.cli.fleet import CoordinatorClient
+from coordinator.service import main
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import protocol as p
 from firmware_host.keys import generate_key_file
@@ -114,3 +115,23 @@ def test_estop_latches_across_restart_and_sigterm_exits_zero(tmp_path: Path):
         assert second.stop() == 0
     finally:
         second.kill()
+
+
+@pytest.mark.timeout(30)
+def test_bad_files_exit_2_naming_what(tmp_path: Path, capsys):
+    generate_key_file(tmp_path / "keys.toml", "k1")
+    two_trucks = tmp_path / "site.toml"
+    text = SITE_FILE.read_text()
+    two_trucks.write_text(text[: text.rindex("[[truck]]")])  # t3 left out: the robot's pair t3/w1 has no truck
+    common = ["--robot", str(ROBOT_FILE), "--listen", free_tcp_endpoint(), "--state-dir", str(tmp_path / "state")]
+    for argv, expected in (
+        (["--site", str(two_trucks), "--keys", str(tmp_path / "keys.toml")], "t3/w1"),
+        (["--site", str(SITE_FILE), "--keys", str(tmp_path / "missing.toml")], "missing.toml"),
+        (["--site", str(SITE_FILE), "--keys", str(tmp_path / "keys.toml"), "--max-clock-uncertainty-ms", "nan"],
+         "clock uncertainty bound"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, *common])
+        assert exit_info.value.code == 2
+        error = capsys.readouterr().err
+        assert expected in error and "Traceback" not in error
