@@ -170,6 +170,14 @@ class WinchExecutor:
         self._wait(lambda: self.mode is Mode.OFF and self._drive_state_name() in _TORQUELESS_STATES, timeout_s,
                    "disable")
 
+    def quick_stop(self, timeout_s: float = 5.0) -> None:
+        """Operator quick stop: the drive's quick-stop ramp, then brake, then torque off (no fault latched)."""
+        with self._cond:
+            if self.mode in (Mode.RUNNING, Mode.HOMING):
+                log.info("winch %s: quick stop commanded", self.winch.name)
+                self._set_mode(Mode.QUICK_STOPPING)
+        self._wait(lambda: self.mode is Mode.OFF, timeout_s, "quick stop")
+
     def fault_reset(self, timeout_s: float = 2.0) -> None:
         """Operator command: clear the latched fault and, if the drive is in FAULT, reset it (edge)."""
         with self._cond:

@@ -68,6 +68,18 @@ def test_motion_refused_while_unhomed_jog_allowed(tmp_path: Path) -> None:
         wait_for(lambda: abs(executor.status().length_m - (start - 0.3)) < 1e-3, 1.0, "jog target reached")
 
 
+def test_operator_quick_stop_ramps_brakes_and_disables(tmp_path: Path) -> None:
+    with hil_truck(make_config(tmp_path)) as (world, agent):
+        executor = agent.executor("w1")
+        executor.jog_by(0.4, speed_mps=0.5)
+        wait_for(lambda: abs(executor.status().speed_mps) > 0.3, 2.0, "moving")
+        executor.quick_stop()
+        drive = world.drive("t1", "w1")
+        assert drive.brake_engaged and executor.status().fault is None
+        wait_for(lambda: drive.state is od.State.SWITCH_ON_DISABLED, 1.0, "torque off")
+        executor.enable()  # no fault latched: enabling again is allowed
+
+
 @pytest.mark.parametrize("method", ["set_position", "switch"])
 def test_homing_methods(tmp_path: Path, method: str) -> None:
     def mutate(data: dict) -> None:
