@@ -178,8 +178,13 @@ def main(argv: list[str] | None = None) -> None:
     try:
         agent.start()
         if not args.no_enable:
-            for executor in agent.executors.values():
-                executor.enable()
+            for name, executor in agent.executors.items():
+                try:
+                    executor.enable()
+                except (DriveError, MotionRefused) as error:
+                    # E.g. a drive that faulted while the agent was down (its heartbeat consumer): the agent
+                    # stays up and reports the fault, so the operator can Reset it over the fleet link.
+                    log.error("winch %s not enabled at start: %s", name, error)
         if args.connect:
             from firmware_host.fleet_link import join_fleet
 

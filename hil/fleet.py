@@ -11,7 +11,13 @@ one HIL truck file per truck whose homing length is the pair's length at the sta
   each with its own clock offset and drift.
 
 Everything is on 127.0.0.1 with multicast scouting off. ``stop()`` ends every process (SIGTERM, then
-SIGKILL after a grace period), also when a start fails half way.
+SIGKILL after a grace period), also when a start fails half way. ``kill`` and ``restart`` play a crash and
+a reboot of one process (an agent restarts on the same truck file and state directory, so its homing
+survives; the coordinator on the same port and state directory, so its e-stop latch survives).
+
+The operator's side of a run (wait for a status condition, home every pair at the start pose, start a
+move and retry a start refused for timing, wait for a move to end) is in the functions below the class,
+shared by the tests, the benchmark and ``rdcr demo``.
 """
 
 from __future__ import annotations
@@ -24,20 +30,26 @@ import selectors
 import signal
 import subprocess
 import sys
+import threading
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import tomli_w
 
 from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import load_robot
+from coordinator.robot import Robot, load_robot
+from firmware_host import protocol as p
 from firmware_host.keys import generate_key_file
 from firmware_host.zenoh_session import free_tcp_endpoint
 from hil.link_proxy import LinkProxy
+
+if TYPE_CHECKING:
+    from coordinator.cli.fleet import CoordinatorClient
 
 _GRACE_S = 5.0
 TPDO_SILENCE_S = 0.5
@@ -69,11 +81,20 @@ class HilFleet:
     clock_drifts_ppm: dict[str, float] = field(default_factory=dict)
     cycle_hz: float = 100.0
     plant_hz: float = 100.0
+    max_clock_uncertainty_ms: float = 1.0  # the coordinator's bound to start a move (the field's 1 ms)
     processes: dict[str, FleetProcess] = field(default_factory=dict)
     proxies: dict[str, LinkProxy] = field(default_factory=dict)
     endpoint: str = ""
     key_path: Path = Path()
     plant_log_path: Path = Path()
+    _argv: dict[str, list[str]] = field(default_factory=dict, repr=False)
+    _starts: dict[str, int] = field(default_factory=dict, repr=False)
+    _world_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @property
+    def site_name(self) -> str:
+        """The site's name (the Zenoh key prefix)."""
+        return tomllib.loads(self.site_path.read_text())["name"]
 
     # --- preparation ---------------------------------------------------------------------------
     def _hil_truck_files(self) -> dict[str, Path]:
@@ -106,7 +127,11 @@ class HilFleet:
         return files
 
     def _spawn(self, name: str, argv: list[str], stdin: int | None = None, stdout: Any = None) -> FleetProcess:
-        log_path = self.workdir / f"{name}.log"
+        """Start one process; a restarted one logs to ``NAME-2.log``, ``NAME-3.log``, ..."""
+        self._argv[name] = argv
+        self._starts[name] = self._starts.get(name, 0) + 1
+        suffix = "" if self._starts[name] == 1 else f"-{self._starts[name]}"
+        log_path = self.workdir / f"{name}{suffix}.log"
         log_file = log_path.open("w")
         process = subprocess.Popen(argv, stdin=stdin, stdout=stdout or log_file, stderr=log_file, text=True,
                                    cwd=self.workdir, start_new_session=True)
@@ -140,13 +165,16 @@ class HilFleet:
         world = self._spawn("world", world_args, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         buses = json.loads(_read_line(world, timeout_s))["buses"]
         self.endpoint = free_tcp_endpoint()
-        self._spawn("coordinator", [
+        coordinator = self._spawn("coordinator", [
             sys.executable, "-m", "coordinator.service", "--site", str(self.site_path.resolve()),
             "--robot", str(self.robot_path.resolve()), "--keys", str(self.key_path),
             "--listen", self.endpoint, "--audit-log", str(self.workdir / "audit.jsonl"),
+            "--state-dir", str(self.workdir / "coordinator-state"),
+            "--max-clock-uncertainty-ms", str(self.max_clock_uncertainty_ms),
         ])
+        self._wait_for_log(coordinator, "ready on", timeout_s)
         coordinator_port = int(self.endpoint.rsplit(":", 1)[1])
-        site_name = tomllib.loads(self.site_path.read_text())["name"]
+        site_name = self.site_name
         for truck, path in trucks.items():
             data = tomllib.loads(path.read_text())
             data["bus"] = {"interface": buses[truck]["interface"], "channel": buses[truck]["channel"],
@@ -166,27 +194,52 @@ class HilFleet:
     def _wait_for_log(self, entry: FleetProcess, text: str, timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
         while text not in entry.log_path.read_text():
-            dead = [p for p in self.processes.values() if not p.alive()]
+            dead = [process for process in (entry, self.processes["world"]) if not process.alive()]
             if dead:
-                raise RuntimeError(f"{dead[0].name} exited at start: {dead[0].log_path.read_text()[-2000:]}")
+                raise RuntimeError(f"{dead[0].name} exited: {dead[0].log_path.read_text()[-2000:]}")
             if time.monotonic() > deadline:
                 log = entry.log_path.read_text()[-2000:]
                 raise RuntimeError(f"{entry.name}: no {text!r} within {timeout_s} s: {log}")
             time.sleep(0.05)
 
     def world_request(self, request: dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
-        """Send one JSON request to the world process (fault injection, drive or plant query)."""
+        """Send one JSON request to the world process (fault injection, drive or plant query); thread-safe."""
         world = self.processes["world"].process
         assert world.stdin is not None
-        world.stdin.write(json.dumps(request) + "\n")
-        world.stdin.flush()
-        return json.loads(_read_line(self.processes["world"], timeout_s))
+        with self._world_lock:
+            world.stdin.write(json.dumps(request) + "\n")
+            world.stdin.flush()
+            return json.loads(_read_line(self.processes["world"], timeout_s))
+
+    def plant_position_m(self) -> np.ndarray:
+        """The platform's true position now (from the plant, not the coordinator's estimate)."""
+        return np.array(self.world_request({"query": "plant"})["plant"]["position_m"])
+
+    def drive_report(self, truck: str, winch: str) -> dict[str, Any]:
+        """What the world knows of one drive (state, position_counts, brake_engaged, fault_code, ...)."""
+        reply = self.world_request({"truck": truck, "winch": winch, "query": "drive"})
+        if not reply["ok"]:
+            raise RuntimeError(f"world: {reply['error']}")
+        return reply["drive"]
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         """Send ``sig`` to one process (e.g. ``agent-t2`` or ``coordinator``)."""
         entry = self.processes[name]
         with contextlib.suppress(ProcessLookupError):
             os.killpg(entry.process.pid, sig)
+
+    def restart(self, name: str, timeout_s: float = 30.0) -> FleetProcess:
+        """Start ``agent-T`` or ``coordinator`` again with its first command line (after ``kill``), once
+        the old process has exited; returns when the agent has joined / the coordinator is listening."""
+        if name not in self._argv or name == "world":
+            raise ValueError(f"{name!r} cannot be restarted (known: agents and coordinator)")
+        old = self.processes[name]
+        if old.alive():
+            self.kill(name)
+        old.process.wait(timeout=_GRACE_S)
+        entry = self._spawn(name, self._argv[name])
+        self._wait_for_log(entry, "joined site" if name.startswith("agent-") else "ready on", timeout_s)
+        return entry
 
     def stop(self) -> None:
         """End every process, agents first (they brake and disable while their drives still run), then
@@ -236,3 +289,91 @@ def _read_line(entry: FleetProcess, timeout_s: float) -> str:
     if not line:
         raise RuntimeError(f"{entry.name} exited: {entry.log_path.read_text()[-2000:]}")
     return line
+
+
+# ------------------------------------------------------------------------------------ operating the fleet
+
+StatusCondition = Callable[[dict[str, Any]], Any]
+# Refusals a loaded machine causes now and then; a later attempt may pass (anything else is final).
+TIMING_REFUSALS = ("clock uncertainty", "clock not synchronised", "first chunks took", "telemetry",
+                   "is moving at", "no position estimate")
+MOVE_END_STATES = ("stopped", "done", "failed")
+
+
+def status(client: CoordinatorClient) -> dict[str, Any]:
+    """The coordinator's status dict (``Coordinator.status()``)."""
+    return client.request(p.StatusRequest()).data
+
+
+def wait_status(client: CoordinatorClient, condition: StatusCondition, timeout_s: float, what: str,
+                show: Callable[[dict[str, Any]], None] | None = None, period_s: float = 0.1) -> dict[str, Any]:
+    """Poll the status until ``condition(status)`` is truthy; TimeoutError naming ``what`` and the
+    coordinator's not-ready reasons after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        data = status(client)
+        if show is not None:
+            show(data)
+        if condition(data):
+            return data
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{what} did not happen within {timeout_s:.0f} s: "
+                               f"{'; '.join(data.get('not_ready') or []) or 'see the status'}")
+        time.sleep(period_s)
+
+
+def all_present(data: dict[str, Any], max_uncertainty_s: float = 1e-3) -> bool:
+    """Every truck present, on the coordinator's robot model, its clock synchronised within the bound."""
+    trucks = data["trucks"]
+    return bool(trucks) and all(t["present"] and t["clock_uncertainty_s"] is not None
+                                and t["clock_uncertainty_s"] < max_uncertainty_s and t["model_ok"] for t in trucks)
+
+
+def all_homed(data: dict[str, Any]) -> bool:
+    """Every winch homed and a position estimate available."""
+    return all(w["homed"] for t in data["trucks"] for w in t["winches"]) and data["estimate"] is not None
+
+
+def home_all(client: CoordinatorClient, robot: Robot, position_m: tuple[float, float, float]) -> None:
+    """Home every pair at its length at ``position_m`` (RuntimeError naming a refused pair)."""
+    lengths_m = inverse_kinematics(robot, np.asarray(position_m, dtype=float))[0]
+    for pair, length_m in zip(robot.pairs, lengths_m, strict=True):
+        reply = client.request(p.HomeRequest(pair.truck, pair.winch, float(length_m)))
+        if not reply.ok:
+            raise RuntimeError(f"homing {pair.key} refused: {reply.message}")
+
+
+def timing_refusal(reply: p.OperatorReply) -> bool:
+    """True when a refused move's every reason is one a loaded machine causes (worth another attempt)."""
+    if reply.ok or reply.code != "refused":
+        return False
+    reasons = reply.message.removeprefix("move refused: ").split("; ")
+    return all(any(kind in reason for kind in TIMING_REFUSALS) for reason in reasons)
+
+
+def start_move(client: CoordinatorClient, request: p.MoveRequest | p.PathRequest, attempts: int = 5,
+               ready_timeout_s: float = 60.0, show: Callable[[dict[str, Any]], None] | None = None,
+               on_refusal: Callable[[int, p.OperatorReply], None] | None = None) -> p.OperatorReply:
+    """Wait until the fleet is ready, send ``request``; retry a start refused for timing alone.
+
+    Returns the last reply: ok, or a refusal that is not about timing, or the last of ``attempts``.
+    """
+    reply = p.OperatorReply(ok=False, code="refused", message="not sent")
+    for attempt in range(1, attempts + 1):
+        wait_status(client, lambda data: data["ready"], ready_timeout_s, "the fleet ready to move", show)
+        reply = client.request(request)
+        if reply.ok or not timing_refusal(reply):
+            return reply
+        if on_refusal is not None:
+            on_refusal(attempt, reply)
+    return reply
+
+
+def wait_move_end(client: CoordinatorClient, move_id: str, timeout_s: float,
+                  show: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Wait until move ``move_id`` is stopped, done or failed; its status dict."""
+    def ended(data: dict[str, Any]) -> bool:
+        move = data["move"]
+        return move is not None and move["move_id"] == move_id and move["state"] in MOVE_END_STATES
+
+    return wait_status(client, ended, timeout_s, f"the end of move {move_id}", show)["move"]
