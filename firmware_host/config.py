@@ -124,6 +124,18 @@ class WinchConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class GnssConfig:
+    """The GNSS receiver on the truck's pole top, whose averaged fixes the agent publishes."""
+
+    port: str  # pyserial URL, e.g. /dev/ttyUSB0
+    fixes: int = 10  # fixes averaged per published position
+    quality: int = 4  # GGA fix quality accepted (4 RTK fixed, 5 RTK float)
+    period_s: float = 10.0  # between published positions
+    timeout_s: float = 30.0  # to collect the fixes of one position
+    baudrate: int = 115200
+
+
+@dataclasses.dataclass(frozen=True)
 class TruckConfig:
     truck_id: str
     path: Path
@@ -136,6 +148,7 @@ class TruckConfig:
     blackbox_dir: Path | None = None
     blackbox_max_bytes: int = 50_000_000
     realtime_priority: int | None = None  # SCHED_FIFO priority of the control thread (None: best effort)
+    gnss: GnssConfig | None = None
 
     @property
     def cycle_hz(self) -> float:
@@ -346,6 +359,7 @@ def parse_truck_config(data: dict[str, Any], path: Path) -> TruckConfig:
     if host_node_id in seen:
         raise top.fail("host_node_id", f"{host_node_id} is also winches.{seen[host_node_id]}.node_id")
     blackbox = top.string("blackbox_dir", None)
+    gnss = _gnss(top.table("gnss")) if "gnss" in top.data else None
     config = TruckConfig(
         truck_id=truck_id, path=path, bus=bus, winches=winches, host_node_id=host_node_id,
         host_heartbeat_period_s=top.number("host_heartbeat_period_s", 0.05, low=0.01, high=5.0),
@@ -354,11 +368,25 @@ def parse_truck_config(data: dict[str, Any], path: Path) -> TruckConfig:
         blackbox_dir=None if blackbox is None else (base_dir / blackbox).resolve(),
         blackbox_max_bytes=top.number("blackbox_max_bytes", 50_000_000, low=10_000, integer=True),
         realtime_priority=top.number("realtime_priority", None, low=1, high=99, integer=True),
+        gnss=gnss,
     )
     if config.drive_heartbeat_consumer_s <= config.host_heartbeat_period_s:
         raise top.fail("drive_heartbeat_consumer_s",
                        f"must exceed host_heartbeat_period_s ({config.host_heartbeat_period_s})")
     top.done()
+    return config
+
+
+def _gnss(t: _Table) -> GnssConfig:
+    config = GnssConfig(
+        port=t.string("port"),
+        fixes=t.number("fixes", 10, low=1, high=10_000, integer=True),
+        quality=t.number("quality", 4, low=1, high=8, integer=True),
+        period_s=t.number("period_s", 10.0, low=0.1, high=3600.0),
+        timeout_s=t.number("timeout_s", 30.0, low=0.1, high=3600.0),
+        baudrate=t.number("baudrate", 115200, low=1200, integer=True),
+    )
+    t.done()
     return config
 
 

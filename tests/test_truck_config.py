@@ -66,6 +66,9 @@ BAD_INPUTS = [
     ("drive_heartbeat_consumer_s", 0.01, "drive_heartbeat_consumer_s: must be >= 0.02"),
     ("winches", {}, "winches: needs at least one winch"),
     ("realtime_priority", 0, "realtime_priority: must be >= 1"),
+    ("gnss.fixes", 5, "gnss.port: missing required field"),
+    ("gnss.baudrate", "fast", "gnss.port: missing required field"),
+    ("gnss", "COM1", "gnss: must be a table"),
 ]
 
 
@@ -105,6 +108,14 @@ def test_unreadable_and_malformed_files(tmp_path: Path) -> None:
     bad.write_text("truck_id = \n")
     with pytest.raises(TruckConfigError, match="not valid TOML"):
         load_truck_config(bad)
+
+
+def test_gnss_receiver_section(tmp_path: Path) -> None:
+    assert make_config(tmp_path).gnss is None
+    config = make_config(tmp_path, mutate=_set("gnss", {"port": "/dev/ttyUSB0", "quality": 5}))
+    assert config.gnss.port == "/dev/ttyUSB0" and config.gnss.quality == 5 and config.gnss.fixes == 10
+    with pytest.raises(TruckConfigError, match=r"gnss.fixes: must be >= 1"):
+        make_config(tmp_path, mutate=_set("gnss", {"port": "/dev/ttyUSB0", "fixes": 0}))
 
 
 def test_relative_paths_follow_the_file(tmp_path: Path) -> None:
