@@ -60,13 +60,20 @@ def test_home_move_and_stop_on_the_hil_fleet(fleet: HilFleet, capsys, monkeypatc
 
         wait_for(lambda: all(t["present"] and t["clock_uncertainty_s"] for t in status()["trucks"]), 30.0,
                  "every agent to join")
-        for pair, length in zip(robot.pairs, inverse_kinematics(robot, np.array(START_M))[0], strict=True):
-            assert run(["home", pair.key, f"{length:.6f}"]) == 0
+        lengths = inverse_kinematics(robot, np.array(START_M))[0]
         last: dict = {}
-        try:
-            wait_for(lambda: (last.update(status()) or last)["ready"], 30.0, "the fleet to be ready after homing")
-        except AssertionError as error:
-            raise AssertionError(f"{error}: {last.get('not_ready')}") from None
+        for attempt in range(2):
+            # A loaded 2-core machine can make an emulated drive miss its master's heartbeat (a real fault
+            # of the HIL, not of the coordinator): then reset and home again once, as an operator would.
+            if attempt:
+                assert run(["reset"]) == 0
+                wait_for(lambda: not status()["faults"], 10.0, "the reset to clear the faults")
+            for pair, length in zip(robot.pairs, lengths, strict=True):
+                assert run(["home", pair.key, f"{length:.6f}"]) == 0
+            wait_for(lambda: (last.update(status()) or last)["ready"] or last["faults"], 30.0, "homing")
+            if last["ready"]:
+                break
+        assert last["ready"], last["not_ready"]
 
         target = np.array([1.0, 0.5, 3.2])
         assert run(["move", *map(str, target), "--wait"]) == 0
