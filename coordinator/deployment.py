@@ -36,6 +36,7 @@ OPTIMISER_SAMPLES = 120
 CHECK_SAMPLES = 900
 # Why a point is not covered, in the order of the margin columns.
 LIMIT_NAMES = ("slack cable (tension below minimum)", "tension above maximum", "cable too short", "cable too long")
+# The margin of a pose whose tensions are not finite (a singular layout): far outside.
 _UNSOLVABLE_MARGIN = -10.0
 # How far the crew typically lands from a planned pole (the robot file's priors, for calibration);
 # a template's own sigmas take precedence.
