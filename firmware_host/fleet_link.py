@@ -6,6 +6,7 @@
   winch limits of the truck file;
 - ``Telemetry`` of every winch at ``telemetry_period_s`` and a ``Fault`` message on every change;
 - a clock queryable answering ``ClockRequest`` with the truck clock's receive and reply times;
+- with a ``[gnss]`` receiver in the truck file, its averaged pole-top fix (``GnssFix``) every period;
 - the command subscriber: every payload goes through ``CommandVerifier`` (signature, freshness,
   replay, schema); rejected ones are counted and logged, never raised. Accepted commands drive the
   executors: trajectory chunks become a ``TrajectoryPlayback`` per winch, ``Authority`` grants,
@@ -26,6 +27,7 @@ from firmware_host import protocol as p
 from firmware_host.agent import TruckAgent
 from firmware_host.drive import DriveError
 from firmware_host.executor import MotionRefused, WinchStatus
+from firmware_host.gnss import GnssError, measure_position
 from firmware_host.keys import Keyring, load_keyring
 from firmware_host.playback import PlaybackError, TrajectoryPlayback
 from firmware_host.trajectory import TrajectoryError
@@ -61,15 +63,16 @@ class TruckFleetLink:
         self._stopping = threading.Event()
         self._reported_faults: dict[str, str] = {}
         self._keys = {leaf: p.truck_key(site, self.truck, leaf)
-                      for leaf in ("command", "telemetry", "presence", "clock", "fault")}
+                      for leaf in ("command", "telemetry", "presence", "clock", "fault", "gnss")}
         self._declared: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._thread = threading.Thread(target=self._report_loop, name="rdcr-fleet-report", daemon=True)
+        self._gnss_thread = threading.Thread(target=self._gnss_loop, name="rdcr-fleet-gnss", daemon=True)
 
     # --- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
         """Declare the token, publishers, clock queryable and command subscriber; start reporting."""
-        for leaf in ("telemetry", "presence", "fault"):
+        for leaf in ("telemetry", "presence", "fault", "gnss"):
             self._publishers[leaf] = self.session.declare_publisher(self._keys[leaf])
         self._declared.append(p.declare_clock_responder(self.session, self._keys["clock"], self.clock.now,
                                                         self.outbox))
@@ -77,6 +80,8 @@ class TruckFleetLink:
         self._declared.append(self.session.liveliness().declare_token(self._keys["presence"]))
         self._publish_presence()
         self._thread.start()
+        if self.agent.config.gnss is not None:
+            self._gnss_thread.start()
 
     def stop_motion(self, timeout_s: float = 10.0) -> bool:
         """End every move's authority now and wait until each winch rests on its path (True if it did)."""
@@ -96,8 +101,9 @@ class TruckFleetLink:
     def close(self) -> None:
         """Stop reporting and undeclare everything (the agent itself is closed by its owner)."""
         self._stopping.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
+        for thread in (self._thread, self._gnss_thread):
+            if thread.is_alive():
+                thread.join(timeout=2.0)
         for entity in reversed(self._declared + list(self._publishers.values())):
             try:
                 entity.undeclare()
@@ -155,6 +161,28 @@ class TruckFleetLink:
                     self._publish_presence()
             except (zenoh.ZError, p.ProtocolError, ValueError) as error:
                 log.error("truck %s: report failed: %s", self.truck, error)
+
+    def _gnss_loop(self) -> None:
+        gnss = self.agent.config.gnss
+        assert gnss is not None
+        failing = False
+        while not self._stopping.is_set():
+            try:
+                fix, _ = measure_position(gnss.port, gnss.fixes, qualities=frozenset({gnss.quality}),
+                                          timeout_s=gnss.timeout_s, baudrate=gnss.baudrate)
+            except GnssError as error:
+                if not failing:
+                    self.report_fault("", "gnss", f"pole-top receiver {gnss.port}: {error}")
+                failing = True
+            else:
+                if failing:
+                    self._put("fault", p.Fault(self.truck, "", "gnss", "pole-top receiver delivering again", False))
+                failing = False
+                self._put("gnss", p.GnssFix(
+                    self.truck, fix.latitude_deg, fix.longitude_deg, fix.ellipsoidal_height_m, fix.count,
+                    fix.horizontal_spread_m, fix.vertical_spread_m, fix.horizontal_sigma_m, fix.vertical_sigma_m,
+                    list(fix.qualities), gnss.port))
+            self._stopping.wait(gnss.period_s)
 
     def report_fault(self, winch: str, code: str, message: str) -> None:
         """Publish a fault the link itself detected (a refused move, a late authority, ...)."""
@@ -258,7 +286,7 @@ class TruckFleetLink:
 def join_fleet(agent: TruckAgent, connect: list[str], site: str, key_file: str) -> TruckFleetLink:
     """Open the Zenoh session to the coordinator and start the fleet link of a started agent."""
     keyring = load_keyring(key_file)
-    session = open_session(connect=connect)
+    session = open_session(connect=connect, mode="client")  # the coordinator is the site's hub
     link = TruckFleetLink(agent, session, site, keyring)
     link.owns_session = True
     link.start()

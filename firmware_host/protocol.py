@@ -86,8 +86,8 @@ def check_name(value: object, what: str) -> str:
     return value
 
 
-TruckLeaf = Literal["command", "telemetry", "presence", "clock", "fault"]
-TRUCK_LEAVES: tuple[str, ...] = ("command", "telemetry", "presence", "clock", "fault")
+TruckLeaf = Literal["command", "telemetry", "presence", "clock", "fault", "gnss"]
+TRUCK_LEAVES: tuple[str, ...] = ("command", "telemetry", "presence", "clock", "fault", "gnss")
 
 
 def coordinator_request_key(site: str) -> str:
@@ -339,6 +339,22 @@ class Fault(_Body, tag="fault"):
     active: bool = True
 
 
+class GnssFix(_Body, tag="gnss_fix"):
+    """An averaged WGS-84 fix of the receiver on the truck's pole top (ellipsoidal height, not sea level)."""
+
+    truck: Name
+    latitude_deg: Annotated[float, msgspec.Meta(ge=-90, le=90)]
+    longitude_deg: Annotated[float, msgspec.Meta(ge=-180, le=180)]
+    ellipsoidal_height_m: float
+    count: Annotated[int, msgspec.Meta(ge=1)]  # fixes averaged
+    horizontal_spread_m: NonNegative  # RMS distance of the fixes from their mean
+    vertical_spread_m: NonNegative
+    horizontal_sigma_m: NonNegative  # standard error of the mean, per axis
+    vertical_sigma_m: NonNegative
+    qualities: list[int]  # GGA fix quality of each fix (4 RTK fixed, 5 RTK float)
+    port: str = ""
+
+
 # --- clock synchronisation ---------------------------------------------------------------------
 
 
@@ -443,7 +459,7 @@ class OperatorReply(_Body, tag="reply"):
     data: dict[str, Any] = msgspec.field(default_factory=dict)
 
 
-TruckReport = Presence | Telemetry | Fault
+TruckReport = Presence | Telemetry | Fault | GnssFix
 AnyMessage = Command | TruckReport | ClockRequest | ClockReply | Estimate | OperatorRequest | OperatorReply
 
 # ------------------------------------------------------------------------------------ encoding

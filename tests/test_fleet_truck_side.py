@@ -93,7 +93,7 @@ def truck_side(paper_robot, tmp_path):
             executor = agent.executor("w1")
             executor.enable()
             executor.home()
-            session = open_session(connect=[endpoint])
+            session = open_session(connect=[endpoint], mode="client")
             sessions.append(session)
             links[config.truck_id] = TruckFleetLink(agent, session, SITE, keyring)
             links[config.truck_id].start()

@@ -15,6 +15,8 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -95,13 +97,10 @@ def _ground(args: argparse.Namespace) -> CommandResult:
                          files=[str(output), str(json_path), str(text_path)])
 
 
-def _gps(args: argparse.Namespace) -> CommandResult:
+def _receiver_fix(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any], str]:
+    """``--port``: one averaged fix read from the receiver; ({pair: fix}, reader report, source text)."""
     from firmware_host.gnss import GnssError, GnssPortError, measure_position, quality_name
 
-    robot = load_robot(args.robot)
-    site = load_site(args.site)
-    pair_index(robot, args.pair)
-    output, json_path, text_path = _check_output(args.output, args.robot, args.site)
     if args.fixes < 1:
         raise InputError(f"--fixes: must be >= 1, got {args.fixes}")
     qualities = args.quality or [4]
@@ -114,19 +113,75 @@ def _gps(args: argparse.Namespace) -> CommandResult:
         raise InputError(str(error)) from None
     except GnssError as error:  # the receiver did not deliver: a valid request that cannot be done
         raise Refusal(str(error)) from None
-    result = calibrate_pair_from_gps(
-        robot, site, args.pair, fix, antenna_height_m=args.antenna_height_m, heading_deg=args.heading_deg,
-        crossbar_length_m=args.crossbar_length_m, max_misalignment_deg=args.max_misalignment_deg,
-    )
-    payload = gps_report(result)
-    payload["reader"] = {"port": args.port, "seen": stats.summary(), "bad_checksums": stats.bad_checksums,
-                         "stale": stats.stale, "accepted_quality": [quality_name(q) for q in qualities]}
-    text = gps_report_text(result) + f"\n  receiver: {stats.summary()}"
-    header = (
-        f"Calibrated by `rdcr calibrate gps` at {_stamp()}: {args.pair} from {fix.count} GNSS fixes on {args.port}\n"
-        f"pole-top sigma {', '.join(f'{s * 1e3:.0f}' for s in result.pole.sigma_m)} mm (x, y, z)"
-    )
-    save_robot(result.robot, output, header=header)
+    reader = {"port": args.port, "seen": stats.summary(), "bad_checksums": stats.bad_checksums,
+              "stale": stats.stale, "accepted_quality": [quality_name(q) for q in qualities]}
+    return {args.pair: fix}, reader, f"{fix.count} GNSS fixes on {args.port}"
+
+
+def _fleet_fixes(args: argparse.Namespace, robot: Any, site: Any) -> tuple[dict[str, Any], dict[str, Any], str]:
+    """``--fleet``: the latest fix each truck agent publishes; pairs of trucks that sent none are left out."""
+    from coordinator.zenoh_session import open_session
+    from firmware_host import protocol as p
+
+    trucks = [pair.truck for pair in robot.pairs]
+    shared = sorted({truck for truck in trucks if trucks.count(truck) > 1})
+    if shared:
+        raise InputError(f"--fleet assumes one pole (one pair) per truck; {', '.join(shared)} carry several")
+    fixes: dict[str, p.GnssFix] = {}
+
+    def on_fix(sample: Any) -> None:
+        try:
+            body = p.unpack(sample.payload, str(sample.key_expr), p.GnssFix).body
+        except p.ProtocolError:
+            return
+        if body.truck in trucks and min(body.qualities, default=0) in (args.quality or [4]):
+            fixes[body.truck] = body
+
+    session = open_session(connect=[args.connect], mode="client")
+    try:
+        subscriber = session.declare_subscriber(p.truck_key(site.name, "*", "gnss"), on_fix)
+        deadline = time.monotonic() + args.timeout_s
+        while len(fixes) < len(trucks) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        subscriber.undeclare()
+    finally:
+        session.close()
+    if not fixes:
+        raise Refusal(f"no truck of site {site.name!r} published a GNSS fix at {args.connect} within "
+                      f"{args.timeout_s:g} s (do the truck files have a [gnss] receiver?)")
+    missing = [truck for truck in trucks if truck not in fixes]
+    reader = {"connect": args.connect, "trucks": sorted(fixes), "missing": missing}
+    by_pair = {pair.key: fixes[pair.truck] for pair in robot.pairs if pair.truck in fixes}
+    return by_pair, reader, f"the GNSS fixes published by {', '.join(sorted(fixes))}"
+
+
+def _gps(args: argparse.Namespace) -> CommandResult:
+    robot = load_robot(args.robot)
+    site = load_site(args.site)
+    if args.fleet == (args.port is not None):
+        raise InputError("calibrate gps: give either --port URL --pair TRUCK/WINCH (one receiver) or --fleet")
+    if args.port is not None:
+        if args.pair is None:
+            raise InputError("calibrate gps: --port needs --pair TRUCK/WINCH (the pole carrying the receiver)")
+        pair_index(robot, args.pair)
+    output, json_path, text_path = _check_output(args.output, args.robot, args.site)
+    fixes, reader, source = _fleet_fixes(args, robot, site) if args.fleet else _receiver_fix(args)
+    reports, texts = [], []
+    for key, fix in fixes.items():
+        result = calibrate_pair_from_gps(
+            robot, site, key, fix, antenna_height_m=args.antenna_height_m, heading_deg=args.heading_deg,
+            crossbar_length_m=args.crossbar_length_m, max_misalignment_deg=args.max_misalignment_deg,
+        )
+        robot = result.robot
+        reports.append(gps_report(result))
+        texts.append(gps_report_text(result))
+    payload = reports[0] if len(reports) == 1 else {"pairs": reports}
+    payload["reader"] = reader
+    text = "\n".join(texts) + f"\n  source: {source}"
+    if reader.get("missing"):
+        text += f"\n  no fix from: {', '.join(reader['missing'])} (their pulleys are unchanged)"
+    header = f"Calibrated by `rdcr calibrate gps` at {_stamp()}: {', '.join(fixes)} from {source}"
+    save_robot(robot, output, header=header)
     _write_reports(json_path, text_path, payload, text)
     payload["output"] = str(output)
     return CommandResult(payload, f"{text}\nwrote {output}", files=[str(output), str(json_path), str(text_path)])
@@ -220,15 +275,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="also fit a constant offset per pair's readings (encoder initialisation error)")
     ground.set_defaults(handler=_ground)
 
-    gps = commands.add_parser("gps", help="one pole top from the GNSS receiver on it")
+    gps = commands.add_parser("gps", help="pole tops from GNSS receivers: one on a port, or every truck's (--fleet)")
     gps.add_argument("robot")
     gps.add_argument("site", help="site file (its frame converts WGS-84 to local)")
-    gps.add_argument("--port", required=True, help="pyserial URL of the receiver, e.g. /dev/ttyUSB0")
-    gps.add_argument("--pair", required=True, help="which pair's pole carries the receiver: TRUCK/WINCH")
+    gps.add_argument("--port", help="pyserial URL of the receiver, e.g. /dev/ttyUSB0")
+    gps.add_argument("--pair", help="which pair's pole carries the receiver on --port: TRUCK/WINCH")
+    gps.add_argument("--fleet", action="store_true", help="take the fixes the truck agents publish")
+    gps.add_argument("--connect", default=os.environ.get("RDCR_CONNECT", "tcp/127.0.0.1:7447"),
+                     help="with --fleet: a Zenoh endpoint of the site network (env RDCR_CONNECT)")
     gps.add_argument("-o", "--output", required=True)
     gps.add_argument("--fixes", type=int, default=DEFAULT_FIXES, help=f"fixes to average (default {DEFAULT_FIXES})")
     gps.add_argument("--quality", type=int, action="append", help="accepted GGA fix quality (default 4, RTK fixed)")
-    gps.add_argument("--timeout-s", type=finite_float, default=DEFAULT_GNSS_TIMEOUT_S)
+    gps.add_argument("--timeout-s", type=finite_float, default=DEFAULT_GNSS_TIMEOUT_S,
+                     help="to read the fixes (--port) or to hear from every truck (--fleet)")
     gps.add_argument("--baudrate", type=int, default=115200)
     gps.add_argument("--max-correction-age-s", type=finite_float, default=30.0,
                      help="reject RTK/DGPS fixes with older corrections")
