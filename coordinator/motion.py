@@ -3,9 +3,10 @@
 The protocol's semantics (``firmware_host.playback`` implements the truck side):
 
 - A move starts at ``t0 = now + lead_s`` (coordinator clock). Before t0 every truck of the move gets
-  ``SetModel``, its first chunks (covering the first authority horizon plus ``ramp_s / 2``, and
-  ``stream_ahead_s`` more) and then ``Authority(move_id, until, ramp_s)``. All times are mapped into
-  each truck's clock with its clock-sync estimate; ``ramp_s`` is the plan's and the same for every truck.
+  ``SetModel``, its first chunks (covering the first authority horizon plus ``ramp_s / 2``) and then
+  ``Authority(move_id, until, ramp_s)``; ``stream_ahead_s`` more is streamed once running. All times are
+  mapped into each truck's clock with its clock-sync estimate; ``ramp_s`` is the plan's, the same for
+  every truck.
 - Every ``authority_period_s`` while the fleet is healthy: stream further chunks so that the samples
   always reach past ``T_a + ramp_s / 2``, then extend T_a to ``min(now + horizon_s,
   latest_authority_s(streamed end, ramp_s))``, the same coordinator instant for every truck.
@@ -175,11 +176,14 @@ class MoveRunner:
             now = self.clock()
             start_s = now + self.config.lead_s
             chunks = {}
-            for key in plan.keys:
-                truck = key.split("/", 1)[0]
-                chunks[key] = plan_chunks(plan, key, move_id, start_s,
-                                          to_truck_s=lambda t, truck=truck: self.fleet.to_truck_s(truck, t),
-                                          samples_per_chunk=self.config.samples_per_chunk)
+            try:
+                for key in plan.keys:
+                    truck = key.split("/", 1)[0]
+                    chunks[key] = plan_chunks(plan, key, move_id, start_s,
+                                              to_truck_s=lambda t, truck=truck: self.fleet.to_truck_s(truck, t),
+                                              samples_per_chunk=self.config.samples_per_chunk)
+            except RuntimeError as error:  # a clock lost since the preconditions: nothing was sent
+                raise Refusal(f"move {move_id} not started: {error}") from None
             move = Move(move_id, plan, np.asarray(target_m, dtype=float), start_s, trucks, chunks)
             self._move = move
             try:
@@ -253,8 +257,11 @@ class MoveRunner:
                 elif move.authority_s is not None and now >= move.authority_s - self.config.extend_guard_s:
                     self._end(move, STOPPING, "authority lapsed before it could be extended (coordinator late)", now)
                 elif now - self._last_grant_s >= self.config.authority_period_s:
-                    self._stream(move, now + self.config.authority_horizon_s)
-                    self._grant(move, now)
+                    try:
+                        self._stream(move, now + self.config.authority_horizon_s)
+                        self._grant(move, now)
+                    except (RuntimeError, KeyError) as error:  # a truck's clock lost between the checks
+                        self.pull_in(f"could not stream to every truck: {error}")
             finish_s = move.authority_s + move.ramp_s + self.config.finish_margin_s if move.authority_s else now
             if move.state == STOPPING and now >= finish_s:
                 move.state = STOPPED

@@ -304,8 +304,11 @@ class Coordinator:
                 move = self.runner.active()
                 if move is None:
                     continue
-                self.runner.tick(self._fleet_problems(running=True))
                 state = self.estimator.latest()
+                problems = self._fleet_problems(running=True)
+                if state is None:  # e.g. lengths the model cannot explain: a sensing fault or a slipped cable
+                    problems.append(f"position estimate lost: {self.estimator.error}")
+                self.runner.tick(problems)
                 self.runner.check_arrival(None if state is None else state.position_m)
             except Exception:  # the supervisor must keep running; a failure here is a bug to see in the log
                 log.exception("supervisor cycle failed")
@@ -598,6 +601,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--state-dir", help=f"state directory (default {_default_state_dir()})")
     parser.add_argument("--max-clock-uncertainty-ms", type=float, default=ServiceConfig.max_clock_uncertainty_s * 1e3,
                         help="clock-sync bound to start a move (default %(default)s ms)")
+    parser.add_argument("--max-speed-mps", type=float, default=MotionLimits.speed_mps,
+                        help="end-effector speed limit of every move (default %(default)s m/s)")
     parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return parser
 
@@ -614,7 +619,8 @@ def main(argv: list[str] | None = None) -> None:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
         sys.exit(2)
     try:
-        config = ServiceConfig(max_clock_uncertainty_s=args.max_clock_uncertainty_ms * 1e-3)
+        config = ServiceConfig(max_clock_uncertainty_s=args.max_clock_uncertainty_ms * 1e-3,
+                               planner=PlannerConfig(limits=MotionLimits(speed_mps=args.max_speed_mps)))
         coordinator = Coordinator(session, site, robot, keyring, audit_log=args.audit_log, state_dir=args.state_dir,
                                   config=config)
         coordinator.start()
