@@ -270,11 +270,11 @@ def test_moves_complete_and_a_stop_ends_on_the_path(following_rig: Rig, capsys, 
     monkeypatch.setenv("RDCR_CONNECT", rig.service.endpoint)
     monkeypatch.setenv("RDCR_SITE", SITE_NAME)
     capsys.readouterr()
-    assert run(["move", "1", "0.5", "3", "--wait"]) == 0  # the CLI waits for the coordinator's verdict
+    assert run(["move", "0.6", "0.3", "3", "--wait"]) == 0  # the CLI waits for the coordinator's verdict
     assert "done: arrived within" in capsys.readouterr().out
-    assert rig.status()["estimate"]["position_m"] == pytest.approx([1.0, 0.5, 3.0], abs=0.02)
+    assert rig.status()["estimate"]["position_m"] == pytest.approx([0.6, 0.3, 3.0], abs=0.02)
 
-    start, target = np.array([1.0, 0.5, 3.0]), np.array([-1.5, -0.5, 3.5])
+    start, target = np.array([0.6, 0.3, 3.0]), np.array([-1.0, -0.3, 3.3])
     reply = rig.client.request(p.MoveRequest(target_m=tuple(target.tolist())))
     assert reply.ok, reply.message
     wait_for(lambda: rig.status()["move"]["progress"] > 0.4, 10.0, "the move to be under way")
