@@ -94,6 +94,14 @@ def test_move_streams_signed_chunks_in_truck_clocks_and_stop_pulls_in(rig: Rig):
         true_offset = rig.peers[truck["name"]].offset_now_s()
         assert abs(truck["clock_offset_s"] - true_offset) < SAME_INSTANT_S, truck["name"]
     assert status["estimate"]["position_m"] == pytest.approx(START_M, abs=1e-6)
+    estimates: list[p.Estimate] = []
+    key = p.estimate_key(SITE_NAME)
+    subscriber = rig.client.session.declare_subscriber(
+        key, lambda sample: estimates.append(p.unpack(sample.payload, key, p.Estimate).body))
+    wait_for(lambda: len(estimates) >= 10, 5.0, "published estimates")  # ~25 Hz
+    subscriber.undeclare()
+    assert estimates[-1].position_m == pytest.approx(START_M, abs=1e-6)
+    assert estimates[-1].pairs == rig.robot.keys and estimates[-1].robot_hash == rig.robot.model_hash()
 
     outside = rig.client.request(p.MoveRequest(target_m=(0.0, 0.0, 20.0)))
     assert not outside.ok and outside.code == "refused_path"
