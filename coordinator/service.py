@@ -52,6 +52,7 @@ from coordinator.site import Site, load_site
 from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
 from firmware_host.keys import KeyFileError, Keyring, load_keyring
+from firmware_host.sdnotify import ServiceNotifier
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +82,9 @@ class ServiceConfig:
 
 
 def _default_state_dir() -> Path:
+    """systemd's StateDirectory (``$STATE_DIRECTORY``) when run as a unit, else ``$XDG_STATE_HOME/rdcr``."""
+    if os.environ.get("STATE_DIRECTORY"):
+        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
     base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
     return Path(base) / "rdcr"
 
@@ -164,6 +168,7 @@ class Coordinator:
                          threading.Thread(target=self._supervise, name="coordinator-supervisor", daemon=True)]
         self._declared: list[Any] = []
         self._estimate_publisher: zenoh.Publisher | None = None
+        self._supervised_s = clock()  # last supervisor cycle, for the systemd watchdog
 
     # --- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -202,6 +207,10 @@ class Coordinator:
             self._estimate_publisher.undeclare()
         self.fleet.close()
         self.audit.close()
+
+    def healthy(self, max_stall_s: float = 1.0) -> bool:
+        """True while the request and supervisor threads run and the supervisor cycled within ``max_stall_s``."""
+        return all(t.is_alive() for t in self._threads) and self.clock() - self._supervised_s < max_stall_s
 
     # --- fleet data ----------------------------------------------------------------------------
     def _pair_readings(self) -> dict[str, PairReading]:
@@ -299,6 +308,7 @@ class Coordinator:
 
     def _supervise(self) -> None:
         while not self._stopping.wait(self.config.supervise_period_s):
+            self._supervised_s = self.clock()
             try:
                 self.jogs.tick()
                 move = self.runner.active()
@@ -631,11 +641,17 @@ def main(argv: list[str] | None = None) -> None:
     stop = threading.Event()  # before this, a signal ends the process at once: nothing moves yet
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    print(f"rdcr-coordinator: ready on {', '.join(args.listen + args.connect)} (site {site.name})", flush=True)
+    where = f"{', '.join(args.listen + args.connect)} (site {site.name})"
+    notifier = ServiceNotifier()  # systemd Type=notify: READY, watchdog pings while healthy, STOPPING
+    notifier.ready(f"serving {where}")
+    notifier.start_watchdog(coordinator.healthy)
+    print(f"rdcr-coordinator: ready on {where}", flush=True)
     while not stop.wait(0.5):
         pass
     log.info("signal received: stopping")
+    notifier.stopping("stopping motion on its path")
     coordinator.close("coordinator shutting down (signal)")
+    notifier.close()
     session.close()
     sys.exit(0)
 

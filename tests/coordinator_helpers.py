@@ -55,7 +55,8 @@ class ServiceProcess:
     """``python -m coordinator.service`` in a subprocess; ``stop()`` sends SIGTERM and returns the exit code."""
 
     def __init__(self, endpoint: str, keys: Path, state_dir: Path, *, robot: Path = ROBOT_FILE,
-                 site: Path = SITE_FILE, audit_log: Path | None = None, max_clock_uncertainty_ms: float = 10.0) -> None:
+                 site: Path = SITE_FILE, audit_log: Path | None = None, max_clock_uncertainty_ms: float = 10.0,
+                 env: dict[str, str] | None = None) -> None:
         self.endpoint = endpoint
         self.audit_log = audit_log or state_dir / "audit.jsonl"
         command = [sys.executable, "-m", "coordinator.service", "--site", str(site), "--robot", str(robot),
@@ -64,7 +65,7 @@ class ServiceProcess:
                    # A loaded 2-core machine: the clock-sync bound is ~1 ms, with spikes of several ms under load.
                    "--max-clock-uncertainty-ms", str(max_clock_uncertainty_ms)]
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                        cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                        cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
         self._ready = threading.Event()
         self.stdout: list[str] = []
         threading.Thread(target=self._read, daemon=True).start()

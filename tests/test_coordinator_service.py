@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import socket
 from pathlib import Path
 
 import msgspec
@@ -135,3 +136,25 @@ def test_bad_files_exit_2_naming_what(tmp_path: Path, capsys):
         assert exit_info.value.code == 2
         error = capsys.readouterr().err
         assert expected in error and "Traceback" not in error
+
+
+@pytest.mark.timeout(60)
+def test_systemd_ready_watchdog_and_stopping(tmp_path: Path):
+    generate_key_file(tmp_path / "keys.toml", "k1")
+    socket_path = tmp_path / "notify.sock"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as notify:
+        notify.bind(str(socket_path))
+        notify.settimeout(10.0)
+        service = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state",
+                                 env={"NOTIFY_SOCKET": str(socket_path), "WATCHDOG_USEC": "400000"})
+        try:
+            assert notify.recv(4096).decode().startswith("READY=1\nSTATUS=serving")
+            assert notify.recv(4096).decode() == "WATCHDOG=1"  # every 0.2 s while the supervisor cycles
+            assert notify.recv(4096).decode() == "WATCHDOG=1"
+            assert service.stop() == 0
+            messages = []
+            while not messages or messages[-1] == "WATCHDOG=1":
+                messages.append(notify.recv(4096).decode())
+            assert messages[-1].startswith("STOPPING=1")
+        finally:
+            service.kill()
