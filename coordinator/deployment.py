@@ -8,10 +8,11 @@ attachment vector, so every pair stays a parallelogram and the end-effector keep
 
 Coverage is judged on sample points of the search area at the working height, with the area
 buffered outward by ``margin_m``: a point is covered when it is in the wrench-feasible workspace
-(``coordinator.workspace.feasible_points``): gravity (and each given external wrench) held with
+(``coordinator.workspace.wrench_condition``): gravity (and each given external wrench) held with
 every tension inside the robot file's window shrunk by ``tension_margin_n``, and every cable length
-inside its limits. ``limit_margins`` measures how far each point is from each of those limits, a
-continuous function of the placement that the search (``coordinator.deployment_search``) optimises.
+inside its limits; or, with ``equilibrium_only``, in the static-equilibrium workspace (the paper's).
+``limit_margins`` measures how far each point is from each of those limits, a continuous function
+of the placement that the search (``coordinator.deployment_search``) optimises.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import Pair, Robot, parse_robot, robot_to_dict
 from coordinator.site import distance_to_polygon_m, polygon_area_m2, polygon_contains, validate_polygon
 from coordinator.statics import Wrench, cable_tensions
-from coordinator.workspace import feasible_points
+from coordinator.workspace import Condition, equilibrium_condition, wrench_condition
 
 # Lengths enter the margin per this many metres (tensions per the platform's weight).
 LENGTH_MARGIN_SCALE_M = 10.0
@@ -70,6 +71,7 @@ class DeploymentRequest:
     wrenches: tuple[Wrench, ...] = ()  # external wrenches (wind, load) to hold besides gravity
     no_park: tuple[NoParkZone, ...] = ()
     clearance_m: float = 2.0  # least distance from a truck to the search area and to no-park zones
+    equilibrium_only: bool = False  # cover with the static-equilibrium workspace (tensions >= 0, nothing else)
     optimiser_samples: int = OPTIMISER_SAMPLES
     check_samples: int = CHECK_SAMPLES
     source: str = field(default="<request>", compare=False)
@@ -103,6 +105,8 @@ class DeploymentRequest:
         bounds = self.template.tension_bounds_n()
         if np.any(bounds[:, 0] + self.tension_margin_n >= bounds[:, 1] - self.tension_margin_n):
             raise InputError(f"{where}: tension_margin_n {self.tension_margin_n:g} N leaves no tension window")
+        if self.equilibrium_only and (self.wrenches or self.tension_margin_n > 0):
+            raise InputError(f"{where}: the static-equilibrium workspace takes no wrenches and no tension margin")
         if min(self.optimiser_samples, self.check_samples) < 10:
             raise InputError(f"{where}: sample counts must be >= 10")
 
@@ -110,6 +114,12 @@ class DeploymentRequest:
     def pair_count(self) -> int:
         """Number of trucks (one pair each)."""
         return self.template.pair_count
+
+    def condition(self, robot: Robot) -> Condition:
+        """What "covered" means for a placed robot: the workspace condition of coordinator.workspace."""
+        if self.equilibrium_only:
+            return equilibrium_condition(robot)
+        return wrench_condition(robot, wrenches=self.wrenches, margin_n=self.tension_margin_n)
 
 
 @dataclass(frozen=True)
@@ -299,26 +309,28 @@ def planned_robot(template: Robot, trucks_m: np.ndarray, pole_height_m: float, c
 
 
 def limit_margins(request: DeploymentRequest, robot: Robot, points_m: np.ndarray) -> np.ndarray:
-    """(N, 4) normalised margins to each limit in LIMIT_NAMES (>= 0 where that limit holds).
+    """(N, 4) normalised margins to each limit in LIMIT_NAMES (>= 0 where that limit holds), under the
+    request's workspace condition.
 
     Tension margins are per the platform's weight, the worst over gravity alone and each wrench;
-    length margins per LENGTH_MARGIN_SCALE_M. An unlimited length has an infinite margin.
+    length margins per LENGTH_MARGIN_SCALE_M. An unlimited bound has an infinite margin.
     """
-    bounds = robot.tension_bounds_n()
-    window = bounds + np.array([request.tension_margin_n, -request.tension_margin_n])
+    condition = request.condition(robot)
+    window = condition.bounds_n
     margins = np.full((len(points_m), 4), np.inf)
-    for wrench in (None, *request.wrenches):
+    for wrench in (None, *condition.wrenches):
         tension = cable_tensions(robot, points_m, wrench, window).tension_n  # (N, n, 2)
         slack = (tension - window[None, :, 0, None]).min(axis=(1, 2)) / robot.weight_n
         overload = (window[None, :, 1, None] - tension).min(axis=(1, 2)) / robot.weight_n
         margins[:, 0] = np.minimum(margins[:, 0], slack)
         margins[:, 1] = np.minimum(margins[:, 1], overload)
-    lengths = inverse_kinematics(robot, points_m)
-    for k, pair in enumerate(robot.pairs):
-        if pair.min_length_m is not None:
-            margins[:, 2] = np.minimum(margins[:, 2], (lengths[:, k] - pair.min_length_m) / LENGTH_MARGIN_SCALE_M)
-        if pair.max_length_m is not None:
-            margins[:, 3] = np.minimum(margins[:, 3], (pair.max_length_m - lengths[:, k]) / LENGTH_MARGIN_SCALE_M)
+    if condition.length_limits:
+        lengths = inverse_kinematics(robot, points_m)
+        for k, pair in enumerate(robot.pairs):
+            if pair.min_length_m is not None:
+                margins[:, 2] = np.minimum(margins[:, 2], (lengths[:, k] - pair.min_length_m) / LENGTH_MARGIN_SCALE_M)
+            if pair.max_length_m is not None:
+                margins[:, 3] = np.minimum(margins[:, 3], (pair.max_length_m - lengths[:, k]) / LENGTH_MARGIN_SCALE_M)
     return np.nan_to_num(margins, nan=_UNSOLVABLE_MARGIN, posinf=np.inf, neginf=_UNSOLVABLE_MARGIN)
 
 
@@ -330,10 +342,10 @@ def point_margin(request: DeploymentRequest, robot: Robot, points_m: np.ndarray)
 def evaluate_coverage(request: DeploymentRequest, robot: Robot, samples: Samples) -> Coverage:
     """Coverage of the search area by one robot (placement), on the given samples.
 
-    Whether a sample is covered is ``workspace.feasible_points`` (the wrench-feasible workspace with
-    length limits); the margins only say which limit an uncovered sample fails.
+    Whether a sample is covered is the request's ``workspace`` condition (wrench-feasible with length
+    limits, or static equilibrium); the margins only say which limit an uncovered sample fails.
     """
-    inside = feasible_points(robot, samples.check_m, margin_n=request.tension_margin_n, wrenches=request.wrenches)
+    inside = request.condition(robot).contains(robot, samples.check_m)
     margins = limit_margins(request, robot, samples.check_m)
     margin = margins.min(axis=1)
     area_count = len(samples.area_m)

@@ -25,7 +25,7 @@ import numpy as np
 from coordinator.deployment import DeploymentRequest, NoParkZone
 from coordinator.errors import InputError
 from coordinator.geodesy import LocalFrame
-from coordinator.robot import Robot
+from coordinator.robot import Robot, parse_robot, robot_to_dict
 from coordinator.site import Site, validate_polygon
 from coordinator.statics import Wrench
 
@@ -134,6 +134,17 @@ def template_crossbar_length_m(template: Robot) -> float:
     return round(float(np.mean(np.linalg.norm(template.pulleys_m[:, 1] - template.pulleys_m[:, 0], axis=1))), 6)
 
 
+def with_tension_limits(template: Robot, min_n: float | None, max_n: float | None) -> Robot:
+    """The template with every pair's per-cable minimum and/or maximum tension replaced (validated)."""
+    data = robot_to_dict(template)
+    for pair in data["pair"]:
+        if min_n is not None:
+            pair["min_tension_n"] = float(min_n)
+        if max_n is not None:
+            pair["max_tension_n"] = float(max_n)
+    return parse_robot(data, source=f"{template.source} (tension limits from the command line)")
+
+
 def wind_wrenches(force_n: float) -> tuple[Wrench, ...]:
     """A horizontal force of ``force_n`` from each of WIND_DIRECTIONS directions (none when 0)."""
     if force_n == 0:
@@ -152,9 +163,15 @@ def request_for_site(
     crossbar_length_m: float | None = None,
     no_park: tuple[NoParkZone, ...] = (),
     wind_n: float = 0.0,
+    tension_min_n: float | None = None,
+    tension_max_n: float | None = None,
     **options: Any,
 ) -> DeploymentRequest:
-    """A planning request for a site and template; unset sizes default to the template's (see docs)."""
+    """A planning request for a site and template; unset sizes default to the template's (see docs).
+
+    ``tension_min_n`` / ``tension_max_n`` replace every pair's per-cable limit in the template (and so
+    in the robot file written for the plan).
+    """
     if trucks is not None and trucks != template.pair_count:
         raise InputError(
             f"{template.source}: the template has {template.pair_count} pairs but {trucks} trucks were asked for "
@@ -169,6 +186,8 @@ def request_for_site(
             )
     if wind_n < 0 or not math.isfinite(wind_n):
         raise InputError(f"wind force must be a finite number >= 0 N, got {wind_n}")
+    if tension_min_n is not None or tension_max_n is not None:
+        template = with_tension_limits(template, tension_min_n, tension_max_n)
     pole = template_pole_height_m(template) if pole_height_m is None else pole_height_m
     height = DEFAULT_WORKING_HEIGHT_FRACTION * pole if working_height_m is None else working_height_m
     crossbar = template_crossbar_length_m(template) if crossbar_length_m is None else crossbar_length_m

@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 
 from coordinator.deployment import DeploymentPlan, buffer_outline_m
 from coordinator.errors import InputError
-from coordinator.workspace import MIN_STEP_M, plot_slice, rule_of_thumb, workspace_slices, wrench_condition
+from coordinator.workspace import MIN_STEP_M, plot_slice, rule_of_thumb, workspace_slices
 
 SLICE_SAMPLES_PER_SIDE = 250
 
@@ -26,12 +26,11 @@ def plot_deployment(plan: DeploymentPlan, path: str | Path, *, title: str = "") 
     """Write the plan's PNG to ``path`` and return it.
 
     The layout, the workspace slice and the rule-of-thumb triangle are drawn by
-    ``coordinator.workspace.plot_slice`` under the planner's own condition (tension window shrunk by
-    the tension margin, the wrenches, the length limits); the site is drawn on top.
+    ``coordinator.workspace.plot_slice`` under the request's workspace condition; the site on top.
     """
     request = plan.request
     robot = plan.placement.robot
-    condition = wrench_condition(robot, wrenches=request.wrenches, margin_n=request.tension_margin_n)
+    condition = request.condition(robot)
     extent = float(np.max(np.ptp(robot.virtual_pulleys_m[:, :2], axis=0)))
     step = max(MIN_STEP_M, extent / SLICE_SAMPLES_PER_SIDE)
     (ws_slice,) = workspace_slices(robot, condition, [request.working_height_m], step_m=step)

@@ -163,6 +163,7 @@ def plan_payload(plan: DeploymentPlan, cases: list[SensitivityCase]) -> dict[str
         "margin_m": request.margin_m,
         "tension_margin_n": request.tension_margin_n,
         "clearance_m": request.clearance_m,
+        "workspace": "static-equilibrium" if request.equilibrium_only else "wrench-feasible",
         "no_park_zones": [zone.name for zone in request.no_park],
         "search_area_m2": polygon_area_m2(request.area_m),
         "trucks": _trucks_payload(plan.placement, request.pole_height_m),
@@ -204,7 +205,8 @@ def plan_text(payload: dict[str, Any]) -> str:
         f"Deployment plan ({payload['status']}): {len(payload['trucks'])} trucks, "
         f"poles {payload['pole_height_m']:g} m, crossbars {payload['crossbar_length_m']:g} m, "
         f"working height {payload['working_height_m']:g} m",
-        f"  search area {payload['search_area_m2']:.0f} m^2, safety margin {payload['margin_m']:g} m, "
+        f"  {payload['workspace']} workspace; search area {payload['search_area_m2']:.0f} m^2, "
+        f"safety margin {payload['margin_m']:g} m, "
         f"tension margin {payload['tension_margin_n']:g} N, truck clearance {payload['clearance_m']:g} m",
     ]
     for truck in payload["trucks"]:

@@ -21,7 +21,7 @@ from coordinator.errors import InputError, Refusal
 from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import Robot
 from coordinator.site import load_site, polygon_contains
-from coordinator.statics import cable_tensions
+from coordinator.statics import cable_tensions, equilibrium_feasible
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 FAST = {"optimiser_samples": 60, "check_samples": 250}
@@ -106,6 +106,17 @@ def test_the_paper_placement_covers_its_rule_of_thumb_triangle_but_not_a_margin(
     assert np.all(_held(paper_robot, _random_points_m(area, 400, 5.0)))
     corners_out = area * 1.05  # the triangle grown 5 % about the centre
     assert not np.all(_held(paper_robot, np.column_stack([corners_out, np.full(3, 5.0)])))
+
+
+@pytest.mark.timeout(60)
+def test_equilibrium_only_plan_is_held_with_non_negative_tensions(paper_robot: Robot) -> None:
+    """The paper's own workspace (tensions >= 0, no upper limit, no length limits) as the coverage test."""
+    area = _midpoint_triangle_m(_paper_trucks_m(paper_robot)) * 1.2
+    request = _request(area, paper_robot, margin_m=0.5, equilibrium_only=True)
+    plan = plan_deployment(request)
+    assert plan.covered
+    _check_robot_file(plan, request)
+    assert np.all(equilibrium_feasible(plan.placement.robot, _random_points_m(area, 400, 5.0)))
 
 
 # ----------------------------------------------------------------------------------------- other sites

@@ -140,6 +140,8 @@ def _site_with_trucks(tmp_path: Path, names: list[str]) -> Path:
         (["--wind", "-5"], "wind force must be"),
         (["--samples", "5"], "sample counts must be >= 10"),
         (["--no-park", "zones.txt"], "cannot read no-park file"),
+        (["--tension-max", "-3"], "max_tension_n: must be > 0"),
+        (["--equilibrium", "--wind", "20"], "takes no wrenches"),
     ],
 )
 def test_bad_command_line_is_refused_with_a_clear_message(

@@ -50,6 +50,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="cover the area buffered outward by this much (m; default 1)")
     parser.add_argument("--tension-margin", type=finite_float, dest="tension_margin_n", default=0.0,
                         help="keep every tension this far inside its window (N; default 0)")
+    parser.add_argument("--tension-min", type=finite_float, dest="tension_min_n",
+                        help="minimum cable tension for every pair (N; default the template's)")
+    parser.add_argument("--tension-max", type=finite_float, dest="tension_max_n",
+                        help="maximum cable tension for every pair (N; default the template's)")
+    parser.add_argument("--equilibrium", action="store_true", dest="equilibrium_only",
+                        help="cover with the static-equilibrium workspace (tensions >= 0 only, as in the paper) "
+                        "instead of the wrench-feasible one")
     parser.add_argument("--wind", type=finite_float, dest="wind_n", default=0.0,
                         help="also hold a horizontal force of this size from 8 directions (N; default 0)")
     parser.add_argument("--clearance", type=finite_float, dest="clearance_m", default=2.0,
@@ -80,6 +87,9 @@ def _plan(args: argparse.Namespace) -> CommandResult:
         crossbar_length_m=args.crossbar_length_m,
         no_park=no_park,
         wind_n=args.wind_n,
+        tension_min_n=args.tension_min_n,
+        tension_max_n=args.tension_max_n,
+        equilibrium_only=args.equilibrium_only,
         margin_m=args.margin_m,
         tension_margin_n=args.tension_margin_n,
         clearance_m=args.clearance_m,
