@@ -1,7 +1,7 @@
 """Operator fleet commands: requests to the running coordinator over Zenoh.
 
     rdcr status [--once]                       live table of trucks, clocks, winches, move, estimate
-    rdcr move X Y Z [--speed V] [--accel A] [--wait]
+    rdcr move X Y Z [--speed V] [--accel A] [--wait]    (Ctrl-C while waiting stops the move)
     rdcr scan --height H --spacing S [--robot ROBOT.toml] [--speed V] [--wait] [--] AREA...
     rdcr stop [--reason TEXT]
     rdcr estop [--reason TEXT]
@@ -278,15 +278,20 @@ def _start_move(args: argparse.Namespace, body: msgspec.Struct) -> CommandResult
 
 
 def _wait_for_move(client: CoordinatorClient, move_id: str) -> dict[str, Any]:
-    """Poll status until move ``move_id`` has ended; its final status."""
-    while True:
-        status = _checked(client.request(p.StatusRequest())).data
-        move = status.get("move") or {}
-        if move.get("move_id") != move_id:
-            return {"move_id": move_id, "state": "unknown", "reason": "the coordinator no longer reports this move"}
-        if move["state"] not in _ACTIVE_MOVE_STATES:
-            return move
-        time.sleep(_WAIT_POLL_S)
+    """Poll status until move ``move_id`` has ended; its final status. Ctrl-C stops the move, then exits."""
+    try:
+        while True:
+            status = _checked(client.request(p.StatusRequest())).data
+            move = status.get("move") or {}
+            if move.get("move_id") != move_id:
+                return {"move_id": move_id, "state": "unknown", "reason": "the coordinator no longer reports it"}
+            if move["state"] not in _ACTIVE_MOVE_STATES:
+                return move
+            time.sleep(_WAIT_POLL_S)
+    except KeyboardInterrupt:
+        reply = client.request(p.StopRequest("operator interrupted rdcr move --wait (Ctrl-C)"))
+        print(f"rdcr: {reply.message}", file=sys.stderr)
+        raise
 
 
 def _move(args: argparse.Namespace) -> CommandResult:
