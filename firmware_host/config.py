@@ -18,6 +18,7 @@ from firmware_host.cia402 import interpolation_period
 
 BUS_INTERFACES = ("virtual", "slcan", "socketcan")
 HOMING_METHODS = ("set_position", "switch")
+WINCH_ROLES = ("pair", "tether")  # a cable pair of the robot, or the end-effector's tether (docs/tether.md)
 REACTIONS = ("hold", "quick_stop", "brake_disable")
 GUARDS = (
     "length_limit", "speed_limit", "accel_limit", "following_error", "slack", "overload",
@@ -121,6 +122,7 @@ class WinchConfig:
     heartbeat_timeout_s: float = 0.35  # agent's consumer timeout for the drive
     missing_tpdo_cycles: int = 5
     encoder_jump_m: float = 0.05  # a position step larger than this within one cycle is a fault
+    role: str = "pair"  # "pair": reels a cable pair of the robot; "tether": lowers a daughter robot
 
 
 @dataclasses.dataclass(frozen=True)
@@ -317,9 +319,13 @@ def _winch(name: str, t: _Table, base_dir: Path) -> WinchConfig:
         heartbeat_timeout_s=t.number("heartbeat_timeout_s", 0.35, low=0.02, high=30.0),
         missing_tpdo_cycles=t.number("missing_tpdo_cycles", 5, low=1, high=1000, integer=True),
         encoder_jump_m=t.number("encoder_jump_m", 0.05, low=0.0, low_open=True, high=10.0),
+        role=t.string("role", "pair", choices=WINCH_ROLES),
     )
     if winch.heartbeat_timeout_s <= winch.heartbeat_period_s:
         raise t.fail("heartbeat_timeout_s", f"must exceed heartbeat_period_s ({winch.heartbeat_period_s})")
+    if winch.role == "tether" and limits.min_tension_n > 0:  # the daughter set down slackens the tether
+        raise t.fail("limits", f"min_tension_n must be 0 for a tether winch (its tension falls to the slack "
+                     f"take-up level whenever the daughter robot rests), got {limits.min_tension_n}")
     t.done()
     return winch
 
