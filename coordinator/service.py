@@ -32,6 +32,7 @@ import signal
 import sys
 import threading
 import time
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,7 +48,7 @@ from coordinator.estimator import Estimator, EstimatorConfig, PairReading
 from coordinator.fleet import FleetConfig, FleetLink
 from coordinator.motion import JogLeases, MotionConfig, MoveRunner
 from coordinator.planner import MotionLimits, PathRefusal, PlannerConfig, plan_path
-from coordinator.robot import Robot, load_robot
+from coordinator.robot import Robot, load_robot, parse_robot
 from coordinator.site import Site, load_site
 from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
@@ -403,6 +404,8 @@ class Coordinator:
             return self._jog(body)
         if isinstance(body, p.HomeRequest):
             return self._home(body)
+        if isinstance(body, p.InstallRobotRequest):
+            return self._install_robot(body)
         raise InputError(f"unsupported request {type(body).__name__}")
 
     def _limits(self, request: p.MoveRequest | p.PathRequest) -> MotionLimits:
@@ -530,6 +533,33 @@ class Coordinator:
         self._manual_preconditions(request.truck, what)
         self.fleet.send(request.truck, p.Home(request.winch, request.length_m))
         return p.OperatorReply(ok=True, message=f"{what} at {request.length_m:.3f} m sent (watch status for homed)")
+
+    def _install_robot(self, request: p.InstallRobotRequest) -> p.OperatorReply:
+        """Switch to another model of the same pairs (a calibration): validated, then SetModel to every truck."""
+        source = "install_robot request"
+        try:
+            robot = parse_robot(tomllib.loads(request.robot_toml), source=source)
+        except tomllib.TOMLDecodeError as error:
+            raise InputError(f"{source}: not valid TOML: {error}") from None
+        if robot.keys != self.robot.keys:
+            raise InputError(f"{source}: its pairs ({', '.join(robot.keys)}) differ from the running model's "
+                             f"({', '.join(self.robot.keys)}); a new pair layout needs a coordinator restart")
+        problems = [f"move {move.move_id} is {move.state}"] if (move := self.runner.active()) is not None else []
+        problems += [f"jog of {jog['pair']} running" for jog in self.jogs.active()]
+        if problems:
+            raise Refusal("install refused: " + "; ".join(problems))
+        previous, model_hash = self.robot_hash, robot.model_hash()
+        self.robot, self.robot_hash = robot, model_hash
+        self.estimator.robot, self.estimator.robot_hash = robot, model_hash
+        self.fleet.robot_hash = model_hash
+        deferred = [truck for truck in dict.fromkeys(pair.truck for pair in robot.pairs)
+                    if not self.fleet.send_model(truck)]
+        log.info("robot model %s (%s) installed, replacing %s", robot.name, model_hash[:12], previous[:12])
+        return p.OperatorReply(
+            ok=True, message=f"robot {robot.name} ({model_hash[:12]}) installed, replacing {previous[:12]}; "
+                             f"SetModel sent{' (deferred: ' + ', '.join(deferred) + ')' if deferred else ''}; "
+                             "moves wait until every truck confirms it",
+            data={"robot_hash": model_hash, "previous_hash": previous, "deferred": deferred})
 
     # --- status --------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:

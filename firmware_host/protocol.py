@@ -444,8 +444,15 @@ class HomeRequest(_Body, tag="home_request"):
     length_m: NonNegative
 
 
+class InstallRobotRequest(_Body, tag="install_robot"):
+    """Switch the running coordinator to another robot model with the same pairs (a calibrated robot file)."""
+
+    robot_toml: Annotated[str, msgspec.Meta(max_length=1_000_000)]  # the robot file's text
+
+
 OperatorRequest = (
     MoveRequest | PathRequest | StopRequest | EStopRequest | ResetRequest | StatusRequest | JogRequest | HomeRequest
+    | InstallRobotRequest
 )
 
 
