@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import itertools
 import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -282,12 +284,20 @@ def test_moves_complete_and_a_stop_ends_on_the_path(following_rig: Rig, capsys, 
     assert "done: arrived within" in capsys.readouterr().out
     assert rig.status()["estimate"]["position_m"] == pytest.approx([0.6, 0.3, 3.0], abs=0.02)
 
+    # The operator's Ctrl-C on a waiting `rdcr move` (its own process) stops the move.
     start, target = np.array([0.6, 0.3, 3.0]), np.array([-1.0, -0.3, 3.3])
-    reply = rig.client.request(p.MoveRequest(target_m=tuple(target.tolist())))
-    assert reply.ok, reply.message
-    wait_for(lambda: rig.status()["move"]["progress"] > 0.4, 10.0, "the move to be under way")
-    assert rig.client.request(p.StopRequest(reason="test")).ok
-    wait_for(lambda: rig.status()["move"]["state"] == "stopped", 10.0, "the stop")
+    command = [str(Path(sys.executable).parent / "rdcr"), "move", *map(str, target), "--wait"]
+    operator = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: (m := rig.status()["move"])["state"] == "running" and m["progress"] > 0.4, 20.0,
+                 "the move to be under way")
+        operator.send_signal(signal.SIGINT)
+        _, stderr = operator.communicate(timeout=10)
+    finally:
+        operator.kill()
+    assert operator.returncode == 130 and "stopping on its path" in stderr
+    move = wait_for(lambda: (m := rig.status()["move"])["state"] == "stopped" and m, 10.0, "the stop")
+    assert "Ctrl-C" in move["reason"]
     estimate = wait_for(lambda: (e := rig.status()["estimate"])["speed_mps"] < 1e-3 and e, 5.0, "rest")
     off_path_m, fraction = distance_to_segment_m(np.array(estimate["position_m"]), start, target)
     assert off_path_m < 5e-3  # every truck ramped from the same instant: at rest on the path ...
