@@ -6,7 +6,6 @@ check the plant's true pose (not the coordinator's estimate).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -23,22 +22,11 @@ EXAMPLES = ROBOT_FILE.parent
 START_M = (0.0, 0.0, 3.0)
 
 
-class TunedHilFleet(HilFleet):
-    """The HIL fleet with the coordinator's state in the work directory and a clock bound for a loaded machine.
-
-    (HilFleet has no parameter for coordinator flags yet: its spawn is extended here.)
-    """
-
-    def _spawn(self, name: str, argv: list[str], **kwargs: Any) -> Any:
-        if name == "coordinator":
-            argv = [*argv, "--state-dir", str(self.workdir / "coordinator-state"), "--max-clock-uncertainty-ms", "10"]
-        return super()._spawn(name, argv, **kwargs)
-
-
 @pytest.fixture
 def fleet(tmp_path: Path):
-    hil = TunedHilFleet(ROBOT_FILE, [EXAMPLES / f"truck-t{i}.toml" for i in (1, 2, 3)], SITE_FILE, tmp_path / "hil",
-                   start_position_m=START_M, clock_offsets_s={"t1": 40.0, "t2": -7.5})
+    hil = HilFleet(ROBOT_FILE, [EXAMPLES / f"truck-t{i}.toml" for i in (1, 2, 3)], SITE_FILE, tmp_path / "hil",
+                   start_position_m=START_M, clock_offsets_s={"t1": 40.0, "t2": -7.5},
+                   max_clock_uncertainty_ms=10.0)  # a loaded 2-core machine: ~1 ms with spikes
     try:
         yield hil.start()
     finally:
