@@ -11,7 +11,8 @@
   replay, schema); rejected ones are counted and logged, never raised. Accepted commands drive the
   executors: trajectory chunks become a ``TrajectoryPlayback`` per winch, ``Authority`` grants,
   extends or pulls in its authority, ``Stop`` ends it now, ``EStop`` ends it and latches until
-  ``Reset``, ``Jog`` and ``Home`` act on one winch.
+  ``Reset``, ``Jog``, ``JogBy`` (an incremental jog, the tether's lower and raise), ``Hold`` and ``Home``
+  act on one winch; an ``EStop`` also holds every tether winch (docs/tether.md).
 """
 
 from __future__ import annotations
@@ -124,7 +125,7 @@ class TruckFleetLink:
         for name, winch in self.agent.config.winches.items():
             lim = winch.limits
             winches.append(p.WinchLimits(name, lim.min_length_m, lim.max_length_m, lim.max_speed_mps,
-                                         lim.max_accel_mps2, lim.min_tension_n, lim.max_tension_n))
+                                         lim.max_accel_mps2, lim.min_tension_n, lim.max_tension_n, winch.role))
         self._put("presence", p.Presence(self.truck, winches, self.heartbeat_period_s, self.robot_hash,
                                          self.software))
 
@@ -219,6 +220,9 @@ class TruckFleetLink:
                 self.estop_latched = True
                 for playback in self.playbacks.values():
                     playback.stop(now_s)
+                for name, winch in self.agent.config.winches.items():
+                    if winch.role == "tether":  # an incremental jog has no dead man: end it here
+                        self.agent.executor(name).hold()
                 log.error("truck %s: e-stop latched: %s", self.truck, body.reason or "no reason given")
             elif isinstance(body, p.Reset):
                 self.estop_latched = False
@@ -228,6 +232,11 @@ class TruckFleetLink:
             elif isinstance(body, p.Jog):
                 self._refuse_if_latched("jog")
                 self.agent.executor(body.winch).jog(body.rate_mps)
+            elif isinstance(body, p.JogBy):
+                self._refuse_if_latched("jog")
+                self.agent.executor(body.winch).jog_by(body.distance_m, body.speed_mps or None)
+            elif isinstance(body, p.Hold):
+                self.agent.executor(body.winch).hold()
             elif isinstance(body, p.Home):
                 self._refuse_if_latched("home")
                 self._jobs.submit(self._home_winch, body.winch, body.length_m)

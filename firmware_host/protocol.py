@@ -273,6 +273,22 @@ class Home(_Body, tag="home"):
     length_m: NonNegative
 
 
+class JogBy(_Body, tag="jog_by"):
+    """Incremental jog: move one winch by distance_m (positive pays out) at up to speed_mps (0: its limit)."""
+
+    signed: ClassVar[bool] = True
+    winch: Name
+    distance_m: float
+    speed_mps: NonNegative = 0.0
+
+
+class Hold(_Body, tag="hold"):
+    """Ramp one winch to a standstill and hold (ends a jog)."""
+
+    signed: ClassVar[bool] = True
+    winch: Name
+
+
 class SetModel(_Body, tag="set_model"):
     """The robot model (its hash) the truck must run: trajectories computed from another are refused."""
 
@@ -280,7 +296,7 @@ class SetModel(_Body, tag="set_model"):
     robot_hash: ModelHash
 
 
-Command = TrajectoryChunk | Authority | Stop | EStop | Reset | Jog | Home | SetModel
+Command = TrajectoryChunk | Authority | Stop | EStop | Reset | Jog | JogBy | Hold | Home | SetModel
 
 # --- truck reports --------------------------------------------------------------------------------
 
@@ -295,6 +311,7 @@ class WinchLimits(_Finite):
     max_accel_mps2: Positive
     min_tension_n: NonNegative  # per pair (both cables)
     max_tension_n: Positive
+    role: Name = "pair"  # "pair": a cable pair of the robot; "tether": the end-effector's tether winch
 
 
 class Presence(_Body, tag="presence"):
@@ -450,8 +467,17 @@ class InstallRobotRequest(_Body, tag="install_robot"):
     robot_toml: Annotated[str, msgspec.Meta(max_length=1_000_000)]  # the robot file's text
 
 
+class TetherRequest(_Body, tag="tether_request"):
+    """Lower (pay out) or raise (reel in) the end-effector's tether by length_m at up to speed_mps, or stop it."""
+
+    action: Literal["lower", "raise", "stop"]
+    length_m: NonNegative = 0.0  # > 0 for lower and raise
+    speed_mps: NonNegative = 0.0  # 0: the coordinator's default tether speed
+
+
 OperatorRequest = (
     MoveRequest | PathRequest | StopRequest | EStopRequest | ResetRequest | StatusRequest | JogRequest | HomeRequest
+    | TetherRequest
     | InstallRobotRequest
 )
 

@@ -47,6 +47,8 @@ EVERY_MESSAGE = [
     p.Reset(winch="w1"),
     p.Jog(winch="w1", rate_mps=-0.05, until_s=1000.5),
     p.Home(winch="w1", length_m=12.5),
+    p.JogBy(winch="tether", distance_m=-0.75, speed_mps=0.2),
+    p.Hold(winch="tether"),
     p.SetModel(robot_hash=HASH),
     p.Presence(truck="t1", winches=[p.WinchLimits("w1", 1.0, 80.0, 0.5, 1.0, 20.0, 4000.0)], robot_hash=HASH),
     p.Telemetry(truck="t1", winches=[p.WinchTelemetry("w1", 10.0, 0.1, 350.0, "operation_enabled", True, "", 1001.0)],
@@ -64,6 +66,7 @@ EVERY_MESSAGE = [
     p.StatusRequest(),
     p.JogRequest(truck="t1", winch="w1", rate_mps=0.02, duration_s=1.0),
     p.HomeRequest(truck="t1", winch="w1", length_m=12.0),
+    p.TetherRequest(action="lower", length_m=1.5, speed_mps=0.1),
     p.OperatorReply(ok=False, code="refused", message="outside the workspace", data={"at_m": 1.25}),
 ]
 
