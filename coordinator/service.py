@@ -50,6 +50,7 @@ from coordinator.motion import JogLeases, MotionConfig, MoveRunner
 from coordinator.planner import MotionLimits, PathRefusal, PlannerConfig, plan_path
 from coordinator.robot import Robot, load_robot, parse_robot
 from coordinator.site import Site, load_site
+from coordinator.tether import TetherConfig, TetherControl
 from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
 from firmware_host.keys import KeyFileError, Keyring, load_keyring
@@ -75,6 +76,7 @@ class ServiceConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     fleet: FleetConfig = field(default_factory=FleetConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    tether: TetherConfig = field(default_factory=TetherConfig)
 
     def __post_init__(self) -> None:
         if not (0 < self.max_clock_uncertainty_s < 1.0 and self.running_uncertainty_factor >= 1):  # NaN fails too
@@ -136,6 +138,7 @@ class Coordinator:
         state_dir: str | Path | None = None,
         config: ServiceConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
+        tether_agent: str | None = None,
     ) -> None:
         self.session = session
         self.site = site
@@ -147,6 +150,9 @@ class Coordinator:
         if unknown:
             raise InputError(f"{robot.source}: pair(s) {', '.join(unknown)} "
                              f"use trucks not in the site file {site.source} ({', '.join(site.truck_names)})")
+        if tether_agent is not None and tether_agent in site.truck_names:
+            raise InputError(f"tether agent {tether_agent!r} is a truck of the site file {site.source}; "
+                             "the end-effector's agent needs a name of its own")
         self.state_dir = Path(state_dir) if state_dir is not None else _default_state_dir()
         try:
             self.state_dir.mkdir(parents=True, exist_ok=True)
@@ -155,14 +161,18 @@ class Coordinator:
         self.audit = AuditLog(audit_log if audit_log is not None else self.state_dir / "audit.jsonl")
         self.estop = EStopLatch(self.state_dir / "estop.json")
         self.request_key = p.coordinator_request_key(site.name)
-        self.fleet = FleetLink(session, site.name, site.truck_names, keyring, self.robot_hash,
+        self.fleet = FleetLink(session, site.name, site.truck_names + ([tether_agent] if tether_agent else []),
+                               keyring, self.robot_hash,
                                config=self.config.fleet, clock=clock, on_truck_lost=self._on_truck_lost,
-                               on_fault=lambda record: self._stop_for(record.truck, f"fault {record.describe()}"))
+                               on_fault=lambda record: self._stop_for(record.truck, f"fault {record.describe()}",
+                                                                      any_move=self.tether.is_agent(record.truck)))
         self.runner = MoveRunner(self.fleet, self.config.motion, clock)
         self.jogs = JogLeases(self.fleet, clock=clock)
         self._replies = p.Outbox(REPLY_SENDER, clock=time.time)
         self.estimator = Estimator(robot, self._pair_readings, self._publish_estimate,
                                    config=self.config.estimator, clock=clock)
+        self.tether = TetherControl(self.fleet, tether_agent, lambda: self.robot, self.estimator, self.config.tether,
+                                    clock)
         self._requests: queue.Queue[zenoh.Query] = queue.Queue(_MAX_QUEUED_REQUESTS)
         self._stopping = threading.Event()
         self._threads = [threading.Thread(target=self._serve, name="coordinator-requests", daemon=True),
@@ -287,6 +297,7 @@ class Coordinator:
         if move is not None:
             problems.append(f"move {move.move_id} is still {move.state}; stop it first")
         problems.extend(f"jog of {jog['pair']} running" for jog in self.jogs.active())
+        problems.extend(self.tether.move_problems())
         problems.extend(self._fleet_problems())
         views = {view.name: view for view in self.fleet.views()}
         for pair in self.robot.pairs:
@@ -298,10 +309,10 @@ class Coordinator:
         return problems
 
     # --- supervision ---------------------------------------------------------------------------
-    def _stop_for(self, truck: str, reason: str) -> None:
+    def _stop_for(self, truck: str, reason: str, *, any_move: bool = False) -> None:
         """Pull authority in at once (from a fleet callback) if the running move involves ``truck``."""
         move = self.runner.active()
-        if move is not None and truck in move.trucks:
+        if move is not None and (any_move or truck in move.trucks):
             self.runner.pull_in(reason)
 
     def _on_truck_lost(self, truck: str, why: str) -> None:
@@ -312,6 +323,7 @@ class Coordinator:
             self._supervised_s = self.clock()
             try:
                 self.jogs.tick()
+                self.tether.tick()
                 move = self.runner.active()
                 if move is None:
                     continue
@@ -395,11 +407,14 @@ class Coordinator:
         if isinstance(body, p.StopRequest):
             text = self.runner.pull_in(f"operator stop{': ' + body.reason if body.reason else ''}")
             jogs = self.jogs.stop_all()
-            return p.OperatorReply(ok=True, message=text + (f"; jog of {', '.join(jogs)} stopped" if jogs else ""))
+            text += (f"; jog of {', '.join(jogs)} stopped" if jogs else "") + self.tether.halt()
+            return p.OperatorReply(ok=True, message=text)
         if isinstance(body, p.EStopRequest):
             return self._estop(body.reason)
         if isinstance(body, p.ResetRequest):
             return self._reset(body.truck, body.winch)
+        if isinstance(body, p.TetherRequest):
+            return self.tether.handle(body, self._manual_preconditions, [jog["pair"] for jog in self.jogs.active()])
         if isinstance(body, p.JogRequest):
             return self._jog(body)
         if isinstance(body, p.HomeRequest):
@@ -431,9 +446,10 @@ class Coordinator:
                         if (limits := views[pair.truck].limits(pair.winch)) is not None}
         config = dataclasses.replace(self.config.planner, limits=self._limits(request))
         started = time.perf_counter()
-        plan = plan_path(self.robot, np.vstack([state.position_m[None], np.asarray(targets, dtype=float)]), config,
-                         truck_limits=truck_limits)
+        points = np.vstack([state.position_m[None], np.asarray(targets, dtype=float)])
+        plan = plan_path(self.tether.planning_robot(), points, config, truck_limits=truck_limits)
         plan_s = time.perf_counter() - started
+        plan = dataclasses.replace(plan, robot_hash=self.robot_hash)  # a payload changes statics, not the geometry
         move = self.runner.start(plan, targets[-1])
         return p.OperatorReply(
             ok=True, move_id=move.move_id,
@@ -601,6 +617,7 @@ class Coordinator:
             "trucks": trucks,
             "move": None if move is None else move.as_dict(now),
             "jogs": self.jogs.active(),
+            "tether": self.tether.status(),
             "estimate": None if state is None else {**state.as_dict(), "age_s": now - state.time_s},
             "estimate_error": self.estimator.error,
             "faults": self._faults({view.name: view for view in self.fleet.views()}),
@@ -643,6 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="clock-sync bound to start a move (default %(default)s ms)")
     parser.add_argument("--max-speed-mps", type=float, default=MotionLimits.speed_mps,
                         help="end-effector speed limit of every move (default %(default)s m/s)")
+    parser.add_argument("--tether-agent", help="the end-effector's tether agent (its truck_id; docs/tether.md)")
     parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return parser
 
@@ -662,7 +680,7 @@ def main(argv: list[str] | None = None) -> None:
         config = ServiceConfig(max_clock_uncertainty_s=args.max_clock_uncertainty_ms * 1e-3,
                                planner=PlannerConfig(limits=MotionLimits(speed_mps=args.max_speed_mps)))
         coordinator = Coordinator(session, site, robot, keyring, audit_log=args.audit_log, state_dir=args.state_dir,
-                                  config=config)
+                                  config=config, tether_agent=args.tether_agent)
         coordinator.start()
     except RdcrError as error:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)

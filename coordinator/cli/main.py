@@ -30,6 +30,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "coordinator.cli.fleet",
     "coordinator.cli.winch",
     "coordinator.cli.demo",
+    "coordinator.cli.tether",
 )
 
 

@@ -1,0 +1,76 @@
+"""Operator tether commands: lower and raise the daughter robot on the end-effector's tether winch.
+
+    rdcr tether lower LENGTH [--speed V] [--wait]   pay out LENGTH metres
+    rdcr tether raise LENGTH [--speed V] [--wait]   reel in LENGTH metres
+    rdcr tether stop                                 ramp the tether to rest and hold
+
+Each sends one ``TetherRequest`` to the running coordinator (the connection flags and exit codes of the
+fleet commands: 0 accepted, 2 bad arguments, 3 refused, 4 no coordinator). ``--wait`` polls the status
+until the tether is at rest again (Ctrl-C sends ``stop``). docs/tether.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from coordinator.cli.fleet import CoordinatorClient, _body, _checked, _client, _connection_flags
+from coordinator.cli.main import CommandResult, finite_float
+from firmware_host import protocol as p
+
+_WAIT_POLL_S = 0.2
+_WAIT_LIMIT_S = 3600.0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``tether lower|raise|stop``."""
+    common = _connection_flags()
+    tether = subparsers.add_parser("tether", help="lower or raise the daughter robot on the tether")
+    commands = tether.add_subparsers(dest="tether_command", metavar="SUBCOMMAND", parser_class=type(tether))
+    for action, help_text in (("lower", "pay the tether out by LENGTH metres"),
+                              ("raise", "reel the tether in by LENGTH metres")):
+        command = commands.add_parser(action, parents=[common], help=help_text)
+        command.add_argument("length", metavar="LENGTH", type=finite_float, help="metres (> 0)")
+        command.add_argument("--speed", type=finite_float, default=0.0,
+                             help="tether speed, m/s (default: the coordinator's)")
+        command.add_argument("--wait", action="store_true", help="wait until the tether is at rest again")
+        command.set_defaults(handler=_move, action=action)
+    stop = commands.add_parser("stop", parents=[common], help="ramp the tether to rest and hold")
+    stop.set_defaults(handler=_stop)
+
+
+def _move(args: argparse.Namespace) -> CommandResult:
+    body = _body(p.TetherRequest, action=args.action, length_m=args.length, speed_mps=args.speed)
+    with _client(args) as client:
+        reply = _checked(client.request(body))
+        if not args.wait:
+            return CommandResult(p.to_builtins(reply), reply.message)
+        tether = wait_at_rest(client)
+    text = (f"{reply.message}\ntether at rest at {tether['length_m']:.3f} m, {tether['tension_n']:.0f} N, "
+            f"payload {tether['payload_kg']:.1f} kg")
+    return CommandResult({**p.to_builtins(reply), "tether": tether}, text)
+
+
+def wait_at_rest(client: CoordinatorClient, timeout_s: float = _WAIT_LIMIT_S) -> dict[str, Any]:
+    """Poll the status until the tether is at rest; its status. Ctrl-C stops the tether, then re-raises."""
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            tether = _checked(client.request(p.StatusRequest())).data["tether"]
+            if not tether["busy"] and tether["length_m"] is not None:
+                return tether
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"tether not at rest within {timeout_s:.0f} s")
+            time.sleep(_WAIT_POLL_S)
+    except KeyboardInterrupt:
+        reply = client.request(p.TetherRequest("stop"))
+        print(f"rdcr: {reply.message}", file=sys.stderr)
+        raise
+
+
+def _stop(args: argparse.Namespace) -> CommandResult:
+    with _client(args) as client:
+        reply = _checked(client.request(p.TetherRequest("stop")))
+    return CommandResult(p.to_builtins(reply), reply.message)
