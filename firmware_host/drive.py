@@ -24,6 +24,8 @@ from firmware_host.winch import CableModel
 
 log = logging.getLogger(__name__)
 
+SDO_RESPONSE_TIMEOUT_S = 1.0
+
 RPDO1 = ((od.CONTROLWORD, 0, 16), (od.TARGET_POSITION, 0, 32))
 TPDO1 = ((od.STATUSWORD, 0, 16), (od.POSITION_ACTUAL, 0, 32), (od.TORQUE_ACTUAL, 0, 16))
 TPDO2 = ((od.VELOCITY_ACTUAL, 0, 32), (od.DIGITAL_INPUTS, 0, 32))
@@ -81,7 +83,9 @@ class DriveLink:
         self.network = network
         self.node = canopen.RemoteNode(winch.node_id, str(winch.eds_path))
         network.add_node(self.node)
-        self.node.sdo.RESPONSE_TIMEOUT = 0.2
+        # SDO runs only outside the cycle (configuration, brake, homing): a loaded truck computer or a busy
+        # bus may answer late, and a late answer to a timed-out request would be taken for the next one.
+        self.node.sdo.RESPONSE_TIMEOUT = SDO_RESPONSE_TIMEOUT_S
         self._lock = threading.Lock()
         self._feedback = Feedback()
         self._tpdo2 = (0, 0)
