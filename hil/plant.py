@@ -47,6 +47,7 @@ class CablePlant:
         self.stiffness_npm = stiffness_npm
         self._pulleys_m = robot.virtual_pulleys_m
         self._weight_n = robot.platform.mass_kg * GRAVITY_MPS2
+        self.payload_n = 0.0  # a downward load on the control point beside the weight (the tether's tension)
         self._position_m: np.ndarray | None = None
 
     def _energy_gradient(self, point: np.ndarray, lengths_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -55,7 +56,7 @@ class CablePlant:
         stretch = np.maximum(distances - lengths_m, 0.0)
         units = offsets / distances[:, None]
         gradient = self.stiffness_npm * (stretch[:, None] * units).sum(axis=0)
-        gradient[2] += self._weight_n
+        gradient[2] += self._weight_n + self.payload_n
         hessian = np.zeros((3, 3))
         for k in np.flatnonzero(stretch > 0):
             outer = np.outer(units[k], units[k])

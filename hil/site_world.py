@@ -5,7 +5,8 @@ the length that holds the platform at ``start_position_m``, then runs the plant 
 every drive's shaft position, converts it to the pair's free cable length (the drum's physical truth,
 ``firmware_host.winch.CableModel``), settles the platform (``hil.plant.CablePlant``) and feeds each pair's
 tension back to its drive as load torque. The platform's true position is logged for path-deviation
-measurement.
+measurement. A truck file whose winch has ``role = "tether"`` (the end-effector's tether) gets the daughter
+robot's load model (``hil.tether.TetherLoad``): its tension loads the tether drive and the platform.
 
 As a process (``python -m hil.site_world --robot R.toml --config T1.toml ...``) every truck's bus is its
 own slcan pseudo-terminal; it prints ``{"buses": {...}}`` and answers JSON lines on stdin like
@@ -28,6 +29,7 @@ from firmware_host.config import TruckConfig, load_truck_config
 from firmware_host.winch import CableModel
 from hil import world as single_world
 from hil.plant import CablePlant, PlantState
+from hil.tether import DEFAULT_DAUGHTER_MASS_KG, TetherLoad
 
 DEFAULT_PLANT_HZ = 250.0
 
@@ -37,7 +39,8 @@ class SiteWorld:
 
     def __init__(self, robot: Robot, configs: list[TruckConfig], transport: str = "slcan",
                  start_position_m: tuple[float, float, float] = (0.0, 0.0, 1.0),
-                 plant_hz: float = DEFAULT_PLANT_HZ, plant_log: TextIO | None = None) -> None:
+                 plant_hz: float = DEFAULT_PLANT_HZ, plant_log: TextIO | None = None,
+                 daughter_mass_kg: float = DEFAULT_DAUGHTER_MASS_KG) -> None:
         self.robot = robot
         self.plant = CablePlant(robot)
         self.world = single_world.World(transport)
@@ -56,6 +59,8 @@ class SiteWorld:
         for (drive, model), length_m in zip(self._pairs, start_lengths, strict=True):
             drive.motor_counts = model.counts(float(length_m))
         self._rated_nm = [int(drive.read(0x6076)) / 1000.0 for drive, _ in self._pairs]
+        self.tethers = [TetherLoad(self.world.drive(config.truck_id, name), CableModel(winch.drum), daughter_mass_kg)
+                        for config in configs for name, winch in config.winches.items() if winch.role == "tether"]
         self.state: PlantState = self.plant.settle(start_lengths)
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -69,6 +74,7 @@ class SiteWorld:
     def step(self) -> PlantState:
         """One plant step: settle on the current lengths and load every drive with its pair's tension."""
         lengths = self.lengths_m()
+        self.plant.payload_n = sum(tether.apply(float(self.state.position_m[2])) for tether in self.tethers)
         state = self.plant.settle(lengths)
         for (drive, model), tension_n, rated_nm in zip(self._pairs, state.pair_tension_n, self._rated_nm,
                                                        strict=True):
@@ -97,7 +103,7 @@ class SiteWorld:
         with self._lock:
             state = self.state
         return {"position_m": state.position_m.tolist(), "pair_tension_n": state.pair_tension_n.tolist(),
-                "slack": state.slack.tolist()}
+                "slack": state.slack.tolist(), "tethers": [tether.report() for tether in self.tethers]}
 
     def stop(self) -> None:
         """Stop the plant and power off every drive."""
@@ -122,10 +128,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--start", type=float, nargs=3, default=(0.0, 0.0, 1.0), metavar=("X", "Y", "Z"))
     parser.add_argument("--plant-hz", type=float, default=DEFAULT_PLANT_HZ)
     parser.add_argument("--plant-log", type=Path, default=None, help="JSON lines of the plant's true state")
+    parser.add_argument("--daughter-mass-kg", type=float, default=DEFAULT_DAUGHTER_MASS_KG,
+                        help="the daughter robot on a tether winch (default %(default)s kg)")
     args = parser.parse_args(argv)
     log_file = args.plant_log.open("w", buffering=1) if args.plant_log else None
     site = SiteWorld(load_robot(args.robot), [load_truck_config(path) for path in args.config], args.transport,
-                     tuple(args.start), args.plant_hz, log_file)
+                     tuple(args.start), args.plant_hz, log_file, args.daughter_mass_kg)
     buses = {truck: {"interface": bus.interface, "channel": bus.channel} for truck, bus in site.buses.items()}
     print(json.dumps({"buses": buses}), flush=True)
     try:
