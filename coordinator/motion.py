@@ -301,13 +301,17 @@ class MoveRunner:
             now = self.clock()
             if move is None or move.state != RUNNING:
                 return "no move running"
-            until_s = now + self.config.stop_lead_s
-            if move.authority_s is not None:
-                until_s = min(until_s, move.authority_s)
-            unreachable = self._send_authority(move, until_s)
-            move.authority_s = until_s
-            self._end(move, STOPPING, reason, now)
             text = f"move {move.move_id} stopping on its path (ramp {move.ramp_s:.2f} s): {reason}"
+            unreachable = []
+            if move.authority_s is not None and move.authority_s <= now:
+                text += "; its authority had already lapsed, every truck is ramping"  # nothing to send
+            else:
+                until_s = now + self.config.stop_lead_s
+                if move.authority_s is not None:
+                    until_s = min(until_s, move.authority_s)
+                unreachable = self._send_authority(move, until_s)
+                move.authority_s = until_s
+            self._end(move, STOPPING, reason, now)
             if unreachable:
                 text += f"; could not reach {', '.join(unreachable)}"
             log.warning("%s", text)

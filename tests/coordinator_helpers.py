@@ -192,10 +192,11 @@ class TruckPeer:
         self.winches[name] = (setpoint.length_m, self.winches[name][1])
         return setpoint.length_m, setpoint.rate_mps
 
-    def commands(self, kind: type) -> list[Received]:
-        """The accepted commands of one type, in arrival order."""
+    def commands(self, kind: type = object, move_id: str | None = None) -> list[Received]:
+        """The accepted commands of one type (of one move, if given), in arrival order."""
         with self._lock:
-            return [r for r in self.received if isinstance(r.body, kind)]
+            return [r for r in self.received if isinstance(r.body, kind)
+                    and (move_id is None or getattr(r.body, "move_id", None) == move_id)]
 
     def offset_now_s(self) -> float:
         """This peer's clock minus the coordinator's (CLOCK_MONOTONIC is shared by every process)."""

@@ -51,10 +51,20 @@ class Rig:
         return wait_for(lambda: (status := self.status())["ready"] and status, 20.0, "the fleet to be ready")
 
     def start_move(self, target_m: tuple[float, float, float] = (1.0, 0.0, 3.0)) -> p.OperatorReply:
-        reply = self.client.request(p.MoveRequest(target_m=target_m))
+        """Start a move and wait for its third authority on every truck.
+
+        A start refused for timing alone (a loaded machine missing the lead) is retried: that refusal is
+        the coordinator's correct answer, not what these tests are about.
+        """
+        for _ in range(3):
+            reply = self.client.request(p.MoveRequest(target_m=target_m))
+            if reply.ok or "sending its first chunks took" not in reply.message:
+                break
+            self.wait_ready()
         assert reply.ok, reply.message
         for peer in self.peers.values():
-            wait_for(lambda peer=peer: len(peer.commands(p.Authority)) >= 3, 10.0, f"authority on {peer.truck}")
+            wait_for(lambda peer=peer: len(peer.commands(p.Authority, reply.move_id)) >= 3, 10.0,
+                     f"authority on {peer.truck}")
         return reply
 
     def close(self) -> None:
@@ -117,27 +127,29 @@ def test_move_streams_signed_chunks_in_truck_clocks_and_stop_pulls_in(rig: Rig):
         assert peer.verifier.rejected == 0, peer.verifier.counts  # every command signed, fresh, in order
         kinds = [type(received.body) for received in peer.received]
         assert kinds[kinds.index(p.TrajectoryChunk) - 1] is p.SetModel  # the model again right before the move
-        chunks = [received.body for received in peer.commands(p.TrajectoryChunk)]
+        chunks = [received.body for received in peer.commands(p.TrajectoryChunk, reply.move_id)]
         assert [chunk.index for chunk in chunks] == list(range(len(chunks)))
         assert {chunk.move_id for chunk in chunks} == {reply.move_id}
         assert {chunk.robot_hash for chunk in chunks} == {robot_hash} and {c.winch for c in chunks} == {"w1"}
         for before, after in itertools.pairwise(chunks):
             assert after.t0_s - before.end_s == pytest.approx(before.step_s, rel=1e-3)
-        first_authority = peer.commands(p.Authority)[0]
-        first_chunk = peer.commands(p.TrajectoryChunk)[0]
+        first_authority = peer.commands(p.Authority, reply.move_id)[0]
+        first_chunk = peer.commands(p.TrajectoryChunk, reply.move_id)[0]
         assert first_chunk.time_s <= first_authority.time_s < first_chunk.body.t0_s  # authority precedes t0
         assert first_authority.body.until_s > first_chunk.body.t0_s
         starts[name] = coordinator_instant(peer, first_chunk.body.t0_s)
         # Every grant is covered by samples streamed before it, ramp included.
-        for index, received in enumerate(peer.received):
+        of_move = peer.commands(move_id=reply.move_id)
+        for index, received in enumerate(of_move):
             if isinstance(received.body, p.Authority):
-                streamed = [r.body.end_s for r in peer.received[:index] if isinstance(r.body, p.TrajectoryChunk)]
+                streamed = [r.body.end_s for r in of_move[:index] if isinstance(r.body, p.TrajectoryChunk)]
                 assert max(streamed) >= received.body.until_s + ramp_extent_s(received.body.ramp_s)
-    t1_rates = [abs(rate) for r in rig.peers["t1"].commands(p.TrajectoryChunk) for rate in r.body.rates_mps]
+    t1_rates = [abs(rate) for r in rig.peers["t1"].commands(p.TrajectoryChunk, reply.move_id)
+                for rate in r.body.rates_mps]
     assert 0.15 < max(t1_rates) <= 0.2 and reply.data["peak_speed_mps"] < 0.5  # planned to the truck's limit
     # One t0 for every truck, whatever its clock offset (1000 s apart).
     assert max(starts.values()) - min(starts.values()) < SAME_INSTANT_S
-    ramps = {received.body.ramp_s for peer in rig.peers.values() for received in peer.commands(p.Authority)}
+    ramps = {r.body.ramp_s for peer in rig.peers.values() for r in peer.commands(p.Authority, reply.move_id)}
     assert ramps == {reply.data["ramp_s"]}
 
     stop = rig.client.request(p.StopRequest(reason="test"))
@@ -156,9 +168,9 @@ def test_move_streams_signed_chunks_in_truck_clocks_and_stop_pulls_in(rig: Rig):
     assert all(pulled_in(peer).until_s == last[name] for name, peer in rig.peers.items())  # never extended again
 
     entries = read_audit_log(rig.service.audit_log)
-    assert [(e["request"]["type"], e["accepted"]) for e in entries] == [("move", False), ("move", True),
-                                                                        ("stop_request", True)]
-    assert entries[1]["move_id"] == reply.move_id and entries[1]["requester"] == "tester"
+    assert (entries[0]["request"]["type"], entries[0]["accepted"]) == ("move", False)  # out of the workspace
+    assert [(e["request"]["type"], e["accepted"]) for e in entries[-2:]] == [("move", True), ("stop_request", True)]
+    assert entries[-2]["move_id"] == reply.move_id and entries[-2]["requester"] == "tester"
 
 
 @pytest.mark.timeout(90)
