@@ -82,6 +82,7 @@ class HilFleet:
     cycle_hz: float = 100.0
     plant_hz: float = 100.0
     max_clock_uncertainty_ms: float = 1.0  # the coordinator's bound to start a move (the field's 1 ms)
+    tether_agent: str | None = None  # the end-effector's tether agent (its truck file among truck_paths)
     processes: dict[str, FleetProcess] = field(default_factory=dict)
     proxies: dict[str, LinkProxy] = field(default_factory=dict)
     endpoint: str = ""
@@ -171,6 +172,7 @@ class HilFleet:
             "--listen", self.endpoint, "--audit-log", str(self.workdir / "audit.jsonl"),
             "--state-dir", str(self.workdir / "coordinator-state"),
             "--max-clock-uncertainty-ms", str(self.max_clock_uncertainty_ms),
+            *([] if self.tether_agent is None else ["--tether-agent", self.tether_agent]),
         ])
         self._wait_for_log(coordinator, "ready on", timeout_s)
         coordinator_port = int(self.endpoint.rsplit(":", 1)[1])
