@@ -98,6 +98,7 @@ class EStopLatch:
     def __init__(self, path: Path) -> None:
         self.path = path
         self.latched, self.reason = False, ""
+        self._lock = threading.Lock()
         try:
             data = json.loads(path.read_text())
             self.latched, self.reason = bool(data["latched"]), str(data.get("reason", ""))
@@ -109,15 +110,16 @@ class EStopLatch:
 
     def set(self, latched: bool, reason: str = "") -> None:
         """Latch or clear (in memory at once), then persist; OSError if the file cannot be written."""
-        self.latched, self.reason = latched, reason
-        data = {"latched": latched, "reason": reason,
-                "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
-        temporary = self.path.with_suffix(".tmp")
-        with open(temporary, "w", encoding="utf-8") as file:
-            json.dump(data, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, self.path)
+        with self._lock:
+            self.latched, self.reason = latched, reason
+            data = {"latched": latched, "reason": reason,
+                    "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+            temporary = self.path.with_suffix(".tmp")
+            with open(temporary, "w", encoding="utf-8") as file:
+                json.dump(data, file)
+                file.flush()
+                os.fsync(file.fileno())
+            os.replace(temporary, self.path)
 
 
 class Coordinator:
@@ -338,6 +340,13 @@ class Coordinator:
 
     # --- requests ------------------------------------------------------------------------------
     def _enqueue(self, query: zenoh.Query) -> None:
+        """Queue a request for the worker; an e-stop is handled at once, here (its latch refuses what is queued)."""
+        try:
+            if isinstance(p.unpack(query.payload, self.request_key, p.OperatorRequest).body, p.EStopRequest):
+                self._reply(query, self.handle(query.payload, str(query.key_expr)))
+                return
+        except p.ProtocolError:
+            pass  # the worker answers it with the reason
         try:
             self._requests.put_nowait(query)
         except queue.Full:
