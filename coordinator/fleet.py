@@ -257,6 +257,13 @@ class FleetLink:
                 log.exception("fleet callback failed on %s", sample.key_expr)
         return guarded
 
+    @staticmethod
+    def _same_truck(body: Any, state: TruckState) -> Any:
+        """``body`` if it names the truck of its key expression, else ProtocolError (logged, ignored)."""
+        if body.truck != state.name:
+            raise p.ProtocolError(p.Reason.MALFORMED, f"a report from truck {body.truck!r} on {state.name}'s key")
+        return body
+
     def _tracked(self, key_expr: Any) -> TruckState | None:
         _, truck, _ = p.parse_truck_key(str(key_expr))
         state = self._trucks.get(truck)
@@ -288,12 +295,12 @@ class FleetLink:
         state = self._tracked(sample.key_expr)
         if state is None:
             return
-        message = p.unpack(sample.payload, str(sample.key_expr), p.Presence)
+        presence = self._same_truck(p.unpack(sample.payload, str(sample.key_expr), p.Presence).body, state)
         now = self.clock()
         with self._lock:
-            state.presence, state.presence_rx_s = message.body, now
-            resend = message.body.robot_hash != self.robot_hash and (
-                state.model_sent_s is None or now - state.model_sent_s >= message.body.heartbeat_period_s)
+            state.presence, state.presence_rx_s = presence, now
+            resend = presence.robot_hash != self.robot_hash and (
+                state.model_sent_s is None or now - state.model_sent_s >= presence.heartbeat_period_s)
         if resend:
             self.send_model(state.name)
 
@@ -312,15 +319,15 @@ class FleetLink:
         state = self._tracked(sample.key_expr)
         if state is None:
             return
-        message = p.unpack(sample.payload, str(sample.key_expr), p.Telemetry)
+        telemetry = self._same_truck(p.unpack(sample.payload, str(sample.key_expr), p.Telemetry).body, state)
         with self._lock:
-            state.telemetry, state.telemetry_rx_s = message.body, self.clock()
+            state.telemetry, state.telemetry_rx_s = telemetry, self.clock()
 
     def _on_fault_sample(self, sample: zenoh.Sample) -> None:
         state = self._tracked(sample.key_expr)
         if state is None:
             return
-        fault = p.unpack(sample.payload, str(sample.key_expr), p.Fault).body
+        fault = self._same_truck(p.unpack(sample.payload, str(sample.key_expr), p.Fault).body, state)
         record = FaultRecord(state.name, fault.winch, fault.code, fault.message, self.clock())
         with self._lock:
             if not fault.active:  # a cleared report clears every fault recorded for that winch
