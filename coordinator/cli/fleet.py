@@ -8,6 +8,7 @@
     rdcr reset [TRUCK[/WINCH]]
     rdcr home TRUCK/WINCH LENGTH
     rdcr jog TRUCK/WINCH RATE --for S
+    rdcr jog TRUCK/WINCH --hold [--rate R]     hold + / - on the terminal (coordinator/cli/jog.py)
 
 Connection (every command): ``--connect ENDPOINT`` (env RDCR_CONNECT, default tcp/127.0.0.1:7447) and
 ``--site SITE.toml`` or ``--site-name NAME`` (env RDCR_SITE: a site file or a site name). Each command
@@ -32,6 +33,7 @@ from typing import Any
 import msgspec
 import numpy as np
 
+from coordinator.cli.jog import add_hold_flags, hold_jog
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError
 from firmware_host import protocol as p
@@ -201,8 +203,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     home.set_defaults(handler=_home)
     jog = subparsers.add_parser("jog", parents=[common], help="reel one winch for a while (dead-man lease)")
     jog.add_argument("pair", metavar="TRUCK/WINCH", type=_pair)
-    jog.add_argument("rate", metavar="RATE", type=finite_float, help="m/s, positive pays out")
-    jog.add_argument("--for", dest="duration", type=finite_float, required=True, help="seconds (<= 10)")
+    jog.add_argument("rate", metavar="RATE", type=finite_float, nargs="?", help="m/s, positive pays out")
+    jog.add_argument("--for", dest="duration", type=finite_float, help="seconds (<= 10)")
+    add_hold_flags(jog)
     jog.set_defaults(handler=_jog)
 
 
@@ -262,6 +265,11 @@ def _home(args: argparse.Namespace) -> CommandResult:
 
 
 def _jog(args: argparse.Namespace) -> CommandResult:
+    if args.hold:
+        with _client(args) as client:
+            return hold_jog(args, client)
+    if args.rate is None or args.duration is None:
+        raise InputError("jog: give RATE and --for SECONDS (or --hold to jog while a key is held)")
     truck, winch = args.pair
     return _simple(args, _body(p.JogRequest, truck=truck, winch=winch, rate_mps=args.rate, duration_s=args.duration))
 
