@@ -1,0 +1,138 @@
+"""The end-effector's tether on the multi-process HIL: the tether agent (an rdcr-agent with a `tether` winch on
+its own slcan bus) lowers and raises the daughter robot; the coordinator's mass model follows its tension.
+
+One fleet (world with the daughter's load model, coordinator with --tether-agent ee, three truck agents and
+the tether agent) serves the tests of this module, in order: refusals before the tether is homed, then
+lowering until the daughter rests on the ground (payload and model tensions fall, a move is refused while
+it lowers), then raising it off the ground again (payload back).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.cli.fleet import CoordinatorClient
+from coordinator.cli.main import run
+from coordinator.robot import GRAVITY_MPS2, load_robot
+from firmware_host import protocol as p
+from firmware_host.config import load_truck_config
+from firmware_host.winch import CableModel
+from hil.fleet import HilFleet, all_present, home_all, wait_status
+from hil.tether import DEFAULT_DAUGHTER_MASS_KG
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLES = ROOT / "examples"
+ROBOT_FILE = EXAMPLES / "paper-triangle.toml"
+SITE_FILE = EXAMPLES / "site-paper.toml"
+TETHER_FILE = EXAMPLES / "tether-ee.toml"
+TRUCK_FILES = [EXAMPLES / f"truck-t{i}.toml" for i in (1, 2, 3)]
+START_M = (0.0, 0.0, 1.0)  # the platform 1 m above the ground; the docked tether is 0.5 m long
+DOCKED_M = 0.5
+LOWER_M = 0.7  # 1.2 m of tether: the daughter reaches the ground
+SPEED_MPS = 0.3
+ROBOT_MASS_KG = 50.0
+CLOCK_BOUND_S = 5e-3  # moves are not the subject here: a loaded machine's clock sync must not hold the tests up
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    fleet = HilFleet(ROBOT_FILE, [*TRUCK_FILES, TETHER_FILE], SITE_FILE, tmp_path_factory.mktemp("tether"), START_M,
+                     max_clock_uncertainty_ms=CLOCK_BOUND_S * 1e3, tether_agent="ee")
+    client = None
+    try:
+        fleet.start()
+        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="tether-test")
+        wait_status(client, lambda data: all_present(data, CLOCK_BOUND_S), 60.0,
+                    "every agent present with its clock synchronised")
+        home_all(client, load_robot(ROBOT_FILE), START_M)
+        yield fleet, client
+    finally:
+        if client is not None:
+            client.close()
+        fleet.stop()
+
+
+def _tether_length_at_drive(fleet: HilFleet) -> float:
+    """The tether's free length from the drive's own position (the world's, not the coordinator's)."""
+    drum = load_truck_config(TETHER_FILE).winches["tether"].drum
+    return CableModel(drum).length_m(fleet.drive_report("ee", "tether")["position_counts"])
+
+
+def _connection(fleet: HilFleet) -> list[str]:
+    return ["--site-name", fleet.site_name, "--connect", fleet.endpoint]
+
+
+def _request(client: CoordinatorClient, action: str, length_m: float = 0.0,
+             speed_mps: float = 0.0) -> p.OperatorReply:
+    return client.request(p.TetherRequest(action, length_m, speed_mps))
+
+
+def _wait_payload(client: CoordinatorClient, carrying: bool, what: str) -> dict:
+    def settled(data: dict) -> bool:
+        tether = data["tether"]
+        return tether["carrying"] is carrying and not tether["busy"] and data["estimate"] is not None
+
+    return wait_status(client, settled, 30.0, what)
+
+
+@pytest.mark.timeout(120)
+def test_refusals_before_homing_and_bad_arguments(fleet, capsys):
+    fleet, client = fleet
+    wait_status(client, lambda data: data["tether"]["length_m"] is not None, 20.0, "tether telemetry")
+    reply = _request(client, "lower", 1.0, SPEED_MPS)
+    assert not reply.ok and reply.code == "refused"
+    assert "not homed" in reply.message and "0.5 m at most" in reply.message, reply.message
+    reply = _request(client, "lower", 0.0)
+    assert not reply.ok and reply.code == "invalid_input" and "length must be > 0" in reply.message
+    reply = _request(client, "raise", 0.2, 5.0)
+    assert not reply.ok and "exceeds the winch's 0.3 m/s" in reply.message, reply.message
+    reply = _request(client, "drop", 0.2)
+    assert not reply.ok and reply.code == "invalid_input" and "action" in reply.message, reply.message
+    assert run(["tether", "lower", "-1", *_connection(fleet)]) == 2
+    assert "length_m" in capsys.readouterr().err
+    # Homing the tether (docked at the truck file's known length) through the coordinator.
+    assert client.request(p.HomeRequest("ee", "tether", DOCKED_M)).ok
+    wait_status(client, lambda data: data["tether"]["homed"] and data["estimate"] is not None, 20.0,
+                "the tether homed")
+    reply = _request(client, "raise", 1.0, SPEED_MPS)  # homed: beyond the length limit (0.2 m)
+    assert not reply.ok and "length limits [0.2, 25.0]" in reply.message, reply.message
+
+
+@pytest.mark.timeout(120)
+def test_lowering_until_the_daughter_rests_then_raising(fleet):
+    fleet, client = fleet
+    hanging = _wait_payload(client, True, "the daughter hanging on the docked tether")
+    tether = hanging["tether"]
+    assert tether["payload_kg"] == pytest.approx(DEFAULT_DAUGHTER_MASS_KG, abs=1.0)
+    assert tether["platform_mass_kg"] == pytest.approx(ROBOT_MASS_KG + tether["payload_kg"])
+    start_m = _tether_length_at_drive(fleet)
+    assert start_m == pytest.approx(DOCKED_M, abs=0.01)
+
+    assert run(["tether", "lower", str(LOWER_M), "--speed", str(SPEED_MPS), *_connection(fleet)]) == 0  # the CLI
+    move = client.request(p.MoveRequest((0.2, 0.0, 1.2), speed_mps=0.2))
+    assert not move.ok and move.code == "refused" and "tether ee/tether is" in move.message, move.message
+    again = _request(client, "lower", 0.1)
+    assert not again.ok and "wait for it or `rdcr tether stop`" in again.message, again.message
+
+    resting = _wait_payload(client, False, "the daughter resting on the ground")
+    assert _tether_length_at_drive(fleet) - start_m == pytest.approx(LOWER_M, abs=0.01)
+    assert resting["tether"]["payload_kg"] == 0.0
+    assert resting["tether"]["platform_mass_kg"] == ROBOT_MASS_KG
+    plant = fleet.world_request({"query": "plant"})["plant"]
+    assert plant["tethers"][0]["hanging"] is False
+    # The estimator's model tensions carried the payload while it hung: pair tension scales with the weight.
+    ratio = (ROBOT_MASS_KG + tether["payload_kg"]) / ROBOT_MASS_KG
+    np.testing.assert_allclose(np.array(hanging["estimate"]["model_tension_n"]),
+                               ratio * np.array(resting["estimate"]["model_tension_n"]), rtol=0.02)
+    measured = np.sum(hanging["estimate"]["measured_tension_n"]) / np.sum(resting["estimate"]["measured_tension_n"])
+    assert measured == pytest.approx(ratio, rel=0.05)
+
+    reply = _request(client, "raise", LOWER_M, SPEED_MPS)
+    assert reply.ok, reply.message
+    lifted = _wait_payload(client, True, "the daughter lifted off the ground")
+    assert _tether_length_at_drive(fleet) == pytest.approx(start_m, abs=0.01)
+    assert lifted["tether"]["payload_kg"] == pytest.approx(DEFAULT_DAUGHTER_MASS_KG, abs=1.0)
+    assert lifted["tether"]["tension_n"] == pytest.approx(DEFAULT_DAUGHTER_MASS_KG * GRAVITY_MPS2, rel=0.1)
