@@ -48,12 +48,12 @@ class TetherConfig:
     default_speed_mps: float = 0.1
     max_unhomed_length_m: float = 0.5  # as the truck file's jog.max_distance_unhomed_m default
     moving_rate_mps: float = 0.005  # |rate| above: the tether is moving
-    settle_margin_s: float = 0.5  # after the planned end of a lower/raise before a move may start
+    start_grace_s: float = 0.5  # after a lower/raise is sent it counts as moving until telemetry shows it
     telemetry_max_age_s: float = 0.4
 
     def __post_init__(self) -> None:
         values = (self.carry_threshold_n, self.release_threshold_n, self.mass_resolution_kg, self.default_speed_mps,
-                  self.max_unhomed_length_m, self.moving_rate_mps, self.settle_margin_s, self.telemetry_max_age_s)
+                  self.max_unhomed_length_m, self.moving_rate_mps, self.start_grace_s, self.telemetry_max_age_s)
         if not all(math.isfinite(v) and v >= 0 for v in values) or self.release_threshold_n > self.carry_threshold_n:
             raise InputError(f"tether config: thresholds must be finite, >= 0 and release ({self.release_threshold_n}"
                              f" N) <= carry ({self.carry_threshold_n} N)")
@@ -85,7 +85,7 @@ class TetherControl:
         self._payload = _Payload()
         self._base: Robot | None = None
         self._effective: Robot | None = None
-        self._busy_until_s = -math.inf
+        self._busy_until_s = -math.inf  # the grace after a lower/raise was sent
         self._action = ""
 
     def is_agent(self, truck: str) -> bool:
@@ -179,10 +179,7 @@ class TetherControl:
             winch = self._winch_name(view)
             self._send(p.Hold(winch), f"tether stop {self.agent}/{winch}")
             with self._lock:
-                limits = view.limits(winch)
-                ramp_s = 2.0 * limits.max_speed_mps / limits.max_accel_mps2 if limits else 1.0
-                self._busy_until_s = min(self._busy_until_s, self._clock() + ramp_s)
-                self._action = "stop"
+                self._busy_until_s = -math.inf
             return p.OperatorReply(ok=True, message=f"tether {self.agent}/{winch}: hold sent (ramping to rest)",
                                    data={"winch": winch})
         what = f"tether {request.action} {self.agent}"
@@ -219,7 +216,7 @@ class TetherControl:
         self._send(p.JogBy(winch, distance_m, speed_mps), what)
         duration_s = request.length_m / speed_mps + 2.0 * speed_mps / limits.max_accel_mps2
         with self._lock:
-            self._busy_until_s = self._clock() + duration_s + self.config.settle_margin_s
+            self._busy_until_s = self._clock() + self.config.start_grace_s
             self._action = "lowering" if distance_m > 0 else "raising"
         return p.OperatorReply(
             ok=True, message=f"{what}: {'lowering' if distance_m > 0 else 'raising'} {request.length_m:.3f} m at "
@@ -256,7 +253,7 @@ class TetherControl:
         robot = self.planning_robot()
         data: dict[str, Any] = {
             "agent": self.agent, "winch": None, "present": False, "length_m": None, "rate_mps": None,
-            "tension_n": None, "homed": None, "fault": "", "busy": "",
+            "tension_n": None, "homed": None, "fault": "", "faults": [], "busy": "",
             "carrying": payload.carrying, "payload_kg": payload.payload_kg, "payload_source": payload.source,
             "platform_mass_kg": robot.platform.mass_kg, "robot_mass_kg": self._robot().platform.mass_kg,
         }
@@ -270,6 +267,7 @@ class TetherControl:
             data["fault"] = str(error)
             return data
         data["winch"] = winch
+        data["faults"] = [record.describe() for record in view.faults if record.winch == winch]
         telemetry = self._telemetry(view, winch)
         if telemetry is not None:
             data.update(length_m=telemetry.length_m, rate_mps=telemetry.rate_mps, tension_n=telemetry.tension_n,

@@ -9,6 +9,8 @@ it lowers), then raising it off the ground again (payload back).
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +22,7 @@ from coordinator.robot import GRAVITY_MPS2, load_robot
 from firmware_host import protocol as p
 from firmware_host.config import load_truck_config
 from firmware_host.winch import CableModel
-from hil.fleet import HilFleet, all_present, home_all, wait_status
+from hil.fleet import HilFleet, all_present, home_all, start_move, status, wait_move_end, wait_status
 from hil.tether import DEFAULT_DAUGHTER_MASS_KG
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,7 +49,7 @@ def fleet(tmp_path_factory):
         client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="tether-test")
         wait_status(client, lambda data: all_present(data, CLOCK_BOUND_S), 60.0,
                     "every agent present with its clock synchronised")
-        home_all(client, load_robot(ROBOT_FILE), START_M)
+        _home_pairs(client)
         yield fleet, client
     finally:
         if client is not None:
@@ -61,6 +63,10 @@ def _tether_length_at_drive(fleet: HilFleet) -> float:
     return CableModel(drum).length_m(fleet.drive_report("ee", "tether")["position_counts"])
 
 
+def _tether(client: CoordinatorClient) -> dict:
+    return status(client)["tether"]
+
+
 def _connection(fleet: HilFleet) -> list[str]:
     return ["--site-name", fleet.site_name, "--connect", fleet.endpoint]
 
@@ -68,6 +74,42 @@ def _connection(fleet: HilFleet) -> list[str]:
 def _request(client: CoordinatorClient, action: str, length_m: float = 0.0,
              speed_mps: float = 0.0) -> p.OperatorReply:
     return client.request(p.TetherRequest(action, length_m, speed_mps))
+
+
+def _faulted(data: dict) -> bool:
+    tether = data["tether"]
+    return bool(data["faults"] or tether["fault"] or tether["faults"]
+                or any(winch["fault"] for truck in data["trucks"] for winch in truck["winches"]))
+
+
+def _with_retry(client: CoordinatorClient, home: Callable[[], None], homed: Callable[[dict], bool],
+                what: str) -> dict:
+    """``home()``, then wait for ``homed``; once more after a fleet reset if a transient fault (a world stall
+    on the loaded machine trips a drive heartbeat) got in the way."""
+    for attempt in (1, 2, 3):
+        if _faulted(status(client)):
+            assert client.request(p.ResetRequest()).ok
+            wait_status(client, lambda data: not _faulted(data), 10.0, "the fleet reset")
+        home()
+        try:
+            return wait_status(client, homed, 15.0, what)
+        except TimeoutError:
+            if attempt == 3:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _home_pairs(client: CoordinatorClient) -> dict:
+    return _with_retry(client, lambda: home_all(client, load_robot(ROBOT_FILE), START_M),
+                       lambda data: data["estimate"] is not None, "every pair homed")
+
+
+def _home_tether(client: CoordinatorClient) -> dict:
+    def home() -> None:
+        assert client.request(p.HomeRequest("ee", "tether", DOCKED_M)).ok
+
+    return _with_retry(client, home, lambda data: data["tether"]["homed"] and data["estimate"] is not None,
+                       "the tether homed")
 
 
 def _wait_payload(client: CoordinatorClient, carrying: bool, what: str) -> dict:
@@ -93,10 +135,7 @@ def test_refusals_before_homing_and_bad_arguments(fleet, capsys):
     assert not reply.ok and reply.code == "invalid_input" and "action" in reply.message, reply.message
     assert run(["tether", "lower", "-1", *_connection(fleet)]) == 2
     assert "length_m" in capsys.readouterr().err
-    # Homing the tether (docked at the truck file's known length) through the coordinator.
-    assert client.request(p.HomeRequest("ee", "tether", DOCKED_M)).ok
-    wait_status(client, lambda data: data["tether"]["homed"] and data["estimate"] is not None, 20.0,
-                "the tether homed")
+    _home_tether(client)
     reply = _request(client, "raise", 1.0, SPEED_MPS)  # homed: beyond the length limit (0.2 m)
     assert not reply.ok and "length limits [0.2, 25.0]" in reply.message, reply.message
 
@@ -136,3 +175,50 @@ def test_lowering_until_the_daughter_rests_then_raising(fleet):
     assert _tether_length_at_drive(fleet) == pytest.approx(start_m, abs=0.01)
     assert lifted["tether"]["payload_kg"] == pytest.approx(DEFAULT_DAUGHTER_MASS_KG, abs=1.0)
     assert lifted["tether"]["tension_n"] == pytest.approx(DEFAULT_DAUGHTER_MASS_KG * GRAVITY_MPS2, rel=0.1)
+
+
+def _assert_tether_still(fleet: HilFleet, window_s: float = 1.0) -> float:
+    """The tether's drive stays within 2 mm over ``window_s``; its length."""
+    first = _tether_length_at_drive(fleet)
+    deadline = time.monotonic() + window_s
+    while time.monotonic() < deadline:
+        assert abs(_tether_length_at_drive(fleet) - first) < 2e-3, "the tether still moves"
+    return first
+
+
+@pytest.mark.timeout(120)
+def test_estop_holds_the_tether_and_moves_carry_the_payload_until_a_tether_fault(fleet):
+    fleet, client = fleet
+    _wait_payload(client, True, "the daughter hanging")
+    start_m = _tether_length_at_drive(fleet)
+    assert _request(client, "lower", LOWER_M, 0.1).ok
+    wait_status(client, lambda data: data["tether"]["length_m"] > start_m + 0.05, 10.0, "lowering under way")
+    assert client.request(p.EStopRequest("tether test")).ok  # the tether agent holds: a JogBy has no dead man
+    wait_status(client, lambda data: not data["tether"]["busy"], 10.0, "the tether held")
+    held_m = _assert_tether_still(fleet)
+    assert start_m + 0.05 < held_m < start_m + LOWER_M - 0.1
+    refused = _request(client, "raise", 0.1)
+    assert not refused.ok and "e-stop latched" in refused.message, refused.message
+    assert client.request(p.ResetRequest()).ok
+    wait_status(client, lambda data: not data["estop_latched"] and not data["tether"]["fault"]
+                and not data["tether"]["faults"], 20.0, "reset")
+    assert _request(client, "raise", held_m - start_m, SPEED_MPS).ok
+    hanging = _wait_payload(client, True, "the daughter raised")
+    assert hanging["tether"]["platform_mass_kg"] == pytest.approx(ROBOT_MASS_KG + DEFAULT_DAUGHTER_MASS_KG, abs=1.0)
+
+    # A move with the daughter hanging: planned with the payload, played by the trucks on the robot file's model.
+    there = start_move(client, p.MoveRequest((0.3, 0.0, 1.1), speed_mps=0.2))
+    assert there.ok, there.message
+    assert wait_move_end(client, there.move_id, 30.0)["state"] == "done"
+    assert _tether(client)["carrying"]
+    # A fault of the tether winch while a move runs stops the move (a caught daughter, a failing brake).
+    back = start_move(client, p.MoveRequest(START_M, speed_mps=0.1))
+    assert back.ok, back.message
+    wait_status(client, lambda data: data["move"]["state"] == "running" and data["move"]["progress"] > 0.2, 20.0,
+                "the move back under way", period_s=0.02)
+    assert fleet.world_request({"truck": "ee", "winch": "tether", "fault": "drive_fault",
+                                "params": {"code": 0x2310}})["ok"]
+    end = wait_move_end(client, back.move_id, 20.0)
+    assert end["state"] == "stopped" and "ee/tether" in end["reason"], end
+    refused = _request(client, "lower", 0.1)
+    assert not refused.ok and "faulted" in refused.message, refused.message
