@@ -32,6 +32,19 @@ COMMAND_MODULES: tuple[str, ...] = (
     "coordinator.cli.demo",
     "coordinator.cli.tether",
 )
+# Where the known commands live: a run imports only its command's module (scipy alone takes seconds to
+# import on a truck laptop); help, or a command not listed here, imports every module.
+COMMAND_HOMES: dict[str, str] = {
+    "ik": "coordinator.cli.geometry",
+    "fk": "coordinator.cli.geometry",
+    "calibrate": "coordinator.cli.calibrate",
+    "workspace": "coordinator.cli.workspace",
+    "plan-deployment": "coordinator.cli.deploy",
+    **dict.fromkeys(("status", "move", "scan", "stop", "estop", "reset", "home", "jog"), "coordinator.cli.fleet"),
+    "winch": "coordinator.cli.winch",
+    "demo": "coordinator.cli.demo",
+    "tether": "coordinator.cli.tether",
+}
 
 
 @dataclass
@@ -65,15 +78,16 @@ def finite_float(text: str) -> float:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full `rdcr` parser with every command group registered."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The `rdcr` parser: every command group, or only the one that registers ``command``."""
     parser = _Parser(
         prog="rdcr",
         description="RDCR: rapidly-deployable cable robot control. "
         "Every command takes --json (anywhere on the line) for machine-readable output.",
     )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for module_name in COMMAND_MODULES:
+    home = COMMAND_HOMES.get(command or "")
+    for module_name in [home] if home in COMMAND_MODULES else COMMAND_MODULES:
         importlib.import_module(module_name).register(subparsers)
     return parser
 
@@ -97,7 +111,7 @@ def run(argv: Sequence[str] | None = None) -> int:
     as_json = "--json" in argv
     argv = [word for word in argv if word != "--json"]
     try:
-        parser = build_parser()
+        parser = build_parser(next((word for word in argv if not word.startswith("-")), None))
         args = parser.parse_args(argv)
         args.json = as_json
         handler: Handler | None = getattr(args, "handler", None)
