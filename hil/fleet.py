@@ -83,6 +83,7 @@ class HilFleet:
     plant_hz: float = 100.0
     max_clock_uncertainty_ms: float = 1.0  # the coordinator's bound to start a move (the field's 1 ms)
     tether_agent: str | None = None  # the end-effector's tether agent (its truck file among truck_paths)
+    max_speed_mps: float | None = None  # the coordinator's speed limit (None: its default)
     processes: dict[str, FleetProcess] = field(default_factory=dict)
     proxies: dict[str, LinkProxy] = field(default_factory=dict)
     endpoint: str = ""
@@ -109,6 +110,8 @@ class HilFleet:
             truck = data["truck_id"]
             data["state_dir"] = str(self.workdir / f"state-{truck}")
             data.pop("blackbox_dir", None)
+            # Heartbeats both ways get the same TPDO_SILENCE_S allowance for a stalled world or agent.
+            data["drive_heartbeat_consumer_s"] = max(data.get("drive_heartbeat_consumer_s", 0.0), TPDO_SILENCE_S)
             for name, winch in data["winches"].items():
                 winch["eds"] = str((path.parent / winch["eds"]).resolve())
                 # One world process serves every truck's drives on a shared machine: allow it
@@ -120,6 +123,7 @@ class HilFleet:
                 following = winch.setdefault("following_error", {})
                 following["base_m"] = max(following.get("base_m", 0.0), 0.03)
                 following["per_speed_s"] = max(following.get("per_speed_s", 0.0), 0.2)
+                winch["heartbeat_timeout_s"] = max(winch.get("heartbeat_timeout_s", 0.0), TPDO_SILENCE_S)
                 if f"{truck}/{name}" in lengths:
                     winch["homing"]["known_length_m"] = lengths[f"{truck}/{name}"]
             out = self.workdir / f"truck-{truck}.toml"
@@ -173,6 +177,7 @@ class HilFleet:
             "--state-dir", str(self.workdir / "coordinator-state"),
             "--max-clock-uncertainty-ms", str(self.max_clock_uncertainty_ms),
             *([] if self.tether_agent is None else ["--tether-agent", self.tether_agent]),
+            *([] if self.max_speed_mps is None else ["--max-speed-mps", str(self.max_speed_mps)]),
         ])
         self._wait_for_log(coordinator, "ready on", timeout_s)
         coordinator_port = int(self.endpoint.rsplit(":", 1)[1])
@@ -343,6 +348,17 @@ def home_all(client: CoordinatorClient, robot: Robot, position_m: tuple[float, f
         reply = client.request(p.HomeRequest(pair.truck, pair.winch, float(length_m)))
         if not reply.ok:
             raise RuntimeError(f"homing {pair.key} refused: {reply.message}")
+
+
+def bring_up(client: CoordinatorClient, robot: Robot, position_m: tuple[float, float, float],
+             timeout_s: float = 60.0, show: Callable[[dict[str, Any]], None] | None = None,
+             max_uncertainty_s: float = 1e-3) -> dict[str, Any]:
+    """Wait for every truck (clock within ``max_uncertainty_s``), home every pair at ``position_m``, wait
+    until homed; the status then."""
+    wait_status(client, lambda data: all_present(data, max_uncertainty_s), timeout_s,
+                "every truck present with its clock synchronised", show)
+    home_all(client, robot, position_m)
+    return wait_status(client, all_homed, timeout_s, "homing of every winch", show)
 
 
 def timing_refusal(reply: p.OperatorReply) -> bool:

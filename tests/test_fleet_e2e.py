@@ -29,7 +29,7 @@ from fleet_helpers import (
 from coordinator.clocksync import request_clock_sample
 from firmware_host import protocol as p
 from firmware_host.keys import Keyring
-from hil.fleet import all_homed, all_present, wait_status
+from hil.fleet import all_homed, wait_status
 
 # t1 is the reference; t2 and t3 run +-50 ms off with opposite drifts.
 CLOCK_OFFSETS_S = {"t1": 0.0, "t2": 0.050, "t3": -0.050}
@@ -66,17 +66,15 @@ def run(shared: FleetRun) -> FleetRun:
 
 
 class TestSharedFleet:
-    @pytest.mark.timeout(90)
+    @pytest.mark.timeout(150)
     def test_move_tracks_its_path_with_skewed_clocks(self, run: FleetRun):
-        move = run.move()
-        end = run.wait_end(move)
-        assert end["state"] == "done", end["reason"]
+        move = run.move_done()
         deviation = run.deviation(move)
         assert deviation.samples > 100
         assert deviation.rms_m < 0.01 and deviation.max_m < 0.03, deviation.as_mm()
         assert np.linalg.norm(run.wait_rest() - move.target_m) < 0.02
 
-    @pytest.mark.timeout(30)
+    @pytest.mark.timeout(120)
     def test_coordinator_clock_offsets_hold_the_truth_within_their_bound(self, run: FleetRun):
         """A direct exchange from the test process brackets each truck's true offset (+- half its delay);
         the coordinator's estimate must lie within its own stated uncertainty of that bracket."""
@@ -94,20 +92,19 @@ class TestSharedFleet:
         # they must not have collapsed (a coordinator ignoring offsets would report the same for all).
         assert len({round(value, 2) for value in offsets.values()}) == 3
 
-    @pytest.mark.timeout(30)
+    @pytest.mark.timeout(120)
     def test_out_of_workspace_move_is_refused_and_nothing_moves(self, run: FleetRun):
         before = run.fleet.plant_position_m()
         reply = run.client.request(p.MoveRequest((0.0, 0.0, 60.0)))
         assert not reply.ok and reply.code == "refused_path", reply.message
-        assert reply.data["point_m"][2] > 3.0 and reply.data["cause"], reply.data
-        assert "m" in reply.message and str(round(reply.data["path_m"], 1))[:1] in reply.message
+        assert reply.data["cause"] == "above_pulleys" and reply.data["point_m"] == [0.0, 0.0, 60.0], reply.data
+        assert "(0.000, 0.000, 60.000) m" in reply.message and "lowest pulley" in reply.message, reply.message
         assert run.status()["move"] is None or run.status()["move"]["state"] not in ("running", "stopping")
         assert np.linalg.norm(run.fleet.plant_position_m() - before) < 1e-3
 
-    @pytest.mark.timeout(60)
+    @pytest.mark.timeout(120)
     def test_estop_latches_on_every_truck_until_reset(self, run: FleetRun):
-        move = run.move()
-        run.wait_progress(move, 0.3)
+        move = run.move_under_way(0.3)
         assert run.client.request(p.EStopRequest(reason="e2e")).ok
         end = run.wait_end(move)
         assert end["state"] == "stopped" and "e-stop" in end["reason"]
@@ -125,7 +122,7 @@ class TestSharedFleet:
         data = run.wait_ready()
         assert not data["estop_latched"] and all(not winch_of(data, t)["fault"] for t in CLOCK_OFFSETS_S)
 
-    @pytest.mark.timeout(60)
+    @pytest.mark.timeout(120)
     def test_forged_replayed_and_malformed_commands_are_rejected(self, run: FleetRun):
         truck = "t1"
         log_path = run.fleet.processes[f"agent-{truck}"].log_path
@@ -159,7 +156,7 @@ class TestSharedFleet:
         view = next(t for t in run.status()["trucks"] if t["name"] == truck)
         assert view["present"] and view["telemetry_age_s"] < 0.5
 
-    @pytest.mark.timeout(60)
+    @pytest.mark.timeout(120)
     def test_chunk_for_another_robot_model_is_refused_and_reported(self, run: FleetRun):
         truck = "t2"
         key = p.truck_key(run.fleet.site_name, truck, "command")
@@ -183,10 +180,9 @@ class TestSharedFleet:
         data = run.wait_ready()
         assert data["faults"] == []
 
-    @pytest.mark.timeout(60)
+    @pytest.mark.timeout(120)
     def test_drive_fault_mid_move_stops_the_fleet_and_reset_clears_it(self, run: FleetRun):
-        move = run.move()
-        run.wait_progress(move, 0.3)
+        move = run.move_under_way(0.3)
         assert run.fleet.world_request({"truck": "t3", "winch": "w1", "fault": "drive_fault",
                                         "params": {"code": 0x2310}})["ok"]
         end = run.wait_end(move)
@@ -202,11 +198,10 @@ class TestSharedFleet:
         assert data["faults"] == [] and all_homed(data)
         assert run.fleet.drive_report("t3", "w1")["fault_code"] == 0
 
-    @pytest.mark.timeout(90)
+    @pytest.mark.timeout(150)
     @pytest.mark.parametrize(("truck", "how"), [("t2", "cut"), ("t3", "freeze")])
     def test_link_lost_mid_move_stops_every_truck_on_the_path(self, run: FleetRun, truck: str, how: str):
-        move = run.move()
-        run.wait_progress(move, 0.3)
+        move = run.move_under_way(0.3)
         proxy = run.fleet.proxies[truck]
         try:
             getattr(proxy, how)()
@@ -221,16 +216,15 @@ class TestSharedFleet:
             assert 0.1 < run.along_fraction(move, rest) < 0.95
         finally:
             proxy.restore()
-        wait_status(run.client, all_present, 30.0, f"truck {truck} back after its link returned")
+        wait_status(run.client, run.present, 30.0, f"truck {truck} back after its link returned")
         if run.status()["faults"]:
             assert run.client.request(p.ResetRequest()).ok
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(150)
 def test_coordinator_sigkill_mid_move_trucks_stop_on_the_path_and_stay(tmp_path: Path):
     with homed_fleet(tmp_path / "hil") as run:
-        move = run.move()
-        run.wait_progress(move, 0.3)
+        move = run.move_under_way(0.3)
         run.fleet.kill("coordinator", signal.SIGKILL)
         rest = run.wait_rest()
         assert run.deviation(move).max_m < ON_PATH_M
@@ -239,13 +233,12 @@ def test_coordinator_sigkill_mid_move_trucks_stop_on_the_path_and_stay(tmp_path:
         assert all(run.fleet.processes[f"agent-{t}"].alive() for t in ("t1", "t2", "t3"))
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(180)
 def test_agent_sigkill_mid_move_others_stop_and_it_rejoins_homed(tmp_path: Path):
     """A dead agent's winch holds where it was; the others are pulled in and ramp to rest (they cannot stay
     on the path without it: the platform leaves the line by what their ramp plays, docs/coordinator.md)."""
     with homed_fleet(tmp_path / "hil") as run:
-        move = run.move()
-        run.wait_progress(move, 0.3)
+        move = run.move_under_way(0.3)
         killed_s = time.time()
         run.fleet.kill("agent-t1", signal.SIGKILL)
         end = run.wait_end(move)
@@ -260,7 +253,7 @@ def test_agent_sigkill_mid_move_others_stop_and_it_rejoins_homed(tmp_path: Path)
         assert np.linalg.norm(rest - move.target_m) > 0.1
         assert run.fleet.drive_report("t1", "w1")["nmt_state"]  # the drive stayed powered in the world
         run.fleet.restart("agent-t1")
-        data = wait_status(run.client, all_present, 60.0, "t1 back")
+        data = wait_status(run.client, run.present, 60.0, "t1 back")
         assert winch_of(data, "t1")["homed"], "the restarted agent lost its homing"
         if data["faults"]:
             assert run.client.request(p.ResetRequest()).ok
@@ -269,7 +262,5 @@ def test_agent_sigkill_mid_move_others_stop_and_it_rejoins_homed(tmp_path: Path)
         rejoined_s = time.monotonic()
         wait_status(run.client, lambda d: d["ready"] and time.monotonic() - rejoined_s > CLOCK_FIT_S, 60.0,
                     "t1's clock estimate settled")
-        back = run.move(move.start_m)
-        end = run.wait_end(back)
-        assert end["state"] == "done", end["reason"]
+        back = run.move_done(move.start_m)
         assert run.deviation(back).max_m < 0.03

@@ -14,8 +14,6 @@ down.
 from __future__ import annotations
 
 import argparse
-import itertools
-import json
 import sys
 import tempfile
 import time
@@ -29,10 +27,10 @@ import numpy as np
 from coordinator.cli.fleet import CoordinatorClient, format_status, lawnmower
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, Refusal
-from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import load_robot
 from coordinator.site import load_site
 from firmware_host import protocol as p
+from hil.measure import PlantLog, deviation_stats, distance_to_polyline
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples"
@@ -67,45 +65,15 @@ class DemoResult:
         }
 
 
-def distance_to_polyline(points_m: np.ndarray, vertices_m: np.ndarray) -> np.ndarray:
-    """(N,) distance of each point to the nearest segment of the polyline through ``vertices_m``."""
-    best = np.full(len(points_m), np.inf)
-    for a, b in itertools.pairwise(vertices_m):
-        ab = b - a
-        length2 = float(ab @ ab)
-        t = np.zeros(len(points_m)) if length2 == 0 else np.clip((points_m - a) @ ab / length2, 0.0, 1.0)
-        best = np.minimum(best, np.linalg.norm(points_m - (a + t[:, None] * ab), axis=1))
-    return best
-
-
-def _wait(client: CoordinatorClient, ready: Callable[[dict[str, Any]], bool], timeout_s: float, what: str,
-          show: Callable[[dict[str, Any]], None]) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        status = client.request(p.StatusRequest()).data
-        show(status)
-        if ready(status):
-            return status
-        if time.monotonic() > deadline:
-            raise Refusal(f"demo: {what} did not happen within {timeout_s:.0f} s: "
-                          f"{'; '.join(status.get('not_ready') or []) or 'see the status above'}")
-        time.sleep(0.5)
-
-
-def _all_present(status: dict[str, Any]) -> bool:
-    trucks = status["trucks"]
-    return bool(trucks) and all(t["present"] and t["clock_uncertainty_s"] is not None
-                                and t["clock_uncertainty_s"] < 1e-3 and t["model_ok"] for t in trucks)
-
-
-def _all_homed(status: dict[str, Any]) -> bool:
-    return all(w["homed"] for t in status["trucks"] for w in t["winches"]) and status["estimate"] is not None
-
-
 def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_mps: float = 0.5,
              show: Callable[[str], None] = print) -> DemoResult:
     """Run the demo; ``show`` receives the live status text. Every process ends before it returns."""
-    from hil.fleet import HilFleet  # the HIL only for this command
+    from hil.fleet import (  # the HIL only for this command
+        HilFleet,
+        bring_up,
+        start_move,
+        wait_move_end,
+    )
 
     workdir = Path(workdir or tempfile.mkdtemp(prefix="rdcr-demo-"))
     robot_path = EXAMPLES / "paper-triangle.toml"
@@ -125,57 +93,34 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
         show(f"HIL fleet up: world, coordinator at {fleet.endpoint}, agents t1 t2 t3 (logs in {workdir})")
         site_name = load_site(EXAMPLES / "site-paper.toml").name
         with CoordinatorClient(fleet.endpoint, site_name, timeout_s=20.0, sender="rdcr-demo") as client:
-            _wait(client, _all_present, 60.0, "every truck present with its clock synchronised", live)
-            start_lengths = inverse_kinematics(robot, np.asarray(START_M))[0]
-            for pair, length_m in zip(robot.pairs, start_lengths, strict=True):
-                reply = client.request(p.HomeRequest(pair.truck, pair.winch, float(length_m)))
-                if not reply.ok:
-                    raise Refusal(f"demo: homing {pair.key} refused: {reply.message}")
-            _wait(client, _all_homed, 60.0, "homing of every winch", live)
+            try:
+                bring_up(client, robot, START_M, show=live)
+            except (TimeoutError, RuntimeError) as error:
+                raise Refusal(f"demo: {error}") from None
             path = lawnmower(SCAN_AREA_M, SCAN_HEIGHT_M, SCAN_SPACING_M)
             waypoints = np.array([START_M, *path, START_M])
             show(f"scanning {len(path)} waypoints at {SCAN_HEIGHT_M} m, {speed_mps} m/s")
-            log_start = fleet.plant_log_path.stat().st_size
+            plant_log = PlantLog(fleet.plant_log_path)
+            mark = plant_log.mark()
             request = p.PathRequest([tuple(map(float, w)) for w in waypoints[1:]], speed_mps)
-            for attempt in range(1, START_ATTEMPTS + 1):
-                _wait(client, lambda status: status["ready"], 60.0, "the fleet ready to move", live)
-                reply = client.request(request)
-                if reply.ok:
-                    break
-                # A refusal for timing (clock uncertainty, a slow start on a busy machine) may pass later.
-                show(f"scan refused (attempt {attempt} of {START_ATTEMPTS}): {reply.message}")
-            else:
+            reply = start_move(client, request, START_ATTEMPTS, show=live, on_refusal=lambda attempt, refused: show(
+                f"scan refused (attempt {attempt} of {START_ATTEMPTS}): {refused.message}"))
+            if not reply.ok:
                 raise Refusal(f"demo: scan refused: {reply.message}")
             began = time.monotonic()
-            move_id = reply.move_id
-
-            def done(status: dict[str, Any]) -> bool:
-                move = status["move"]
-                if move is None or move["move_id"] != move_id:
-                    return False
-                if move["state"] in ("stopped", "failed"):
-                    raise Refusal(f"demo: the scan ended {move['state']}: {move['reason']}")
-                return move["state"] == "done"
-
-            _wait(client, done, 300.0, "the scan", live)
+            move = wait_move_end(client, reply.move_id, 300.0, live)
+            if move["state"] != "done":
+                raise Refusal(f"demo: the scan ended {move['state']}: {move['reason']}")
             duration_s = time.monotonic() - began
             show(format_status(client.request(p.StatusRequest()).data))
-        records = _plant_records(fleet.plant_log_path, log_start)
-    positions = np.array([r["position_m"] for r in records])
-    deviation = distance_to_polyline(positions, waypoints)
-    tensions = np.array([r["tension_n"] for r in records])
-    times = np.array([r["t_s"] for r in records]) - records[0]["t_s"]
+        records = plant_log.since(mark)
+    positions = records.position_m
+    deviation = deviation_stats(positions, waypoints)
+    times = records.t_s - records.t_s[0]
     if plot_path is not None:
-        write_plot(plot_path, waypoints, positions, times, tensions, robot.keys)
-    return DemoResult(waypoints, duration_s, float(np.sqrt(np.mean(deviation**2))),
-                      float(np.percentile(deviation, 99)), float(np.max(deviation)),
+        write_plot(plot_path, waypoints, positions, times, records.tension_n, robot.keys)
+    return DemoResult(waypoints, duration_s, deviation.rms_m, deviation.p99_m, deviation.max_m,
                       float(np.linalg.norm(positions[-1] - waypoints[-1])), plot_path, workdir)
-
-
-def _plant_records(path: Path, offset: int) -> list[dict[str, Any]]:
-    with path.open() as file:
-        file.seek(offset)
-        return [json.loads(line) for line in file if line.endswith("\n")]
 
 
 def write_plot(path: Path, waypoints_m: np.ndarray, positions_m: np.ndarray, times_s: np.ndarray,
