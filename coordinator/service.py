@@ -46,6 +46,7 @@ from coordinator.audit import AuditLog
 from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.estimator import Estimator, EstimatorConfig, PairReading
 from coordinator.fleet import FleetConfig, FleetLink
+from coordinator.kinematics import cable_rates
 from coordinator.motion import JogLeases, MotionConfig, MoveRunner
 from coordinator.planner import MotionLimits, PathRefusal, PlannerConfig, plan_path
 from coordinator.robot import Robot, load_robot, parse_robot
@@ -59,6 +60,8 @@ from firmware_host.sdnotify import ServiceNotifier
 log = logging.getLogger(__name__)
 
 REPLY_SENDER = "coordinator"
+# A Cartesian jog must stay inside the workspace this long past its lease (the winches' stopping time).
+CARTESIAN_JOG_LOOKAHEAD_S = 0.5
 _MAX_QUEUED_REQUESTS = 64
 
 
@@ -430,6 +433,8 @@ class Coordinator:
             return self._home(body)
         if isinstance(body, p.InstallRobotRequest):
             return self._install_robot(body)
+        if isinstance(body, p.CartesianJogRequest):
+            return self._cartesian_jog(body)
         raise InputError(f"unsupported request {type(body).__name__}")
 
     def _limits(self, request: p.MoveRequest | p.PathRequest) -> MotionLimits:
@@ -585,6 +590,37 @@ class Coordinator:
                              f"SetModel sent{' (deferred: ' + ', '.join(deferred) + ')' if deferred else ''}; "
                              "moves wait until every truck confirms it",
             data={"robot_hash": model_hash, "previous_hash": previous, "deferred": deferred})
+
+    def _cartesian_jog(self, request: p.CartesianJogRequest) -> p.OperatorReply:
+        """Jog the control point: every pair's winch at its cable rate for the velocity here, for the duration.
+
+        The move preconditions hold (a running jog aside) and the straight line to where the velocity leads
+        within the duration plus ``CARTESIAN_JOG_LOOKAHEAD_S`` must pass the planner's workspace checks. The
+        rates are those at the current estimate: each renewal (every ~0.1 s while a key is held) re-aims them.
+        """
+        velocity = np.asarray(request.velocity_mps, dtype=float)
+        speed, limit = float(np.linalg.norm(velocity)), self.config.planner.limits.speed_mps
+        what = f"cartesian jog at ({', '.join(f'{v:+.3f}' for v in velocity)}) m/s"
+        if speed > limit:
+            raise Refusal(f"{what} refused: {speed:.3f} m/s exceeds the speed limit {limit} m/s")
+        problems = [text for text in self._move_problems() if not text.startswith("jog of ")]
+        state = self.estimator.latest()
+        if problems or state is None:
+            raise Refusal(f"{what} refused: " + "; ".join(problems or ["no position estimate"]))
+        position = state.position_m
+        if speed > 0:
+            ahead = position + velocity * (request.duration_s + CARTESIAN_JOG_LOOKAHEAD_S)
+            plan_path(self.tether.planning_robot(), np.vstack([position, ahead]), self.config.planner)
+        rates = cable_rates(self.robot, position, velocity)[0]
+        for pair, rate in zip(self.robot.pairs, rates, strict=True):
+            limits = self.fleet.view(pair.truck).limits(pair.winch)
+            if limits is not None and abs(rate) > limits.max_speed_mps:
+                raise Refusal(f"{what} refused: pair {pair.key} would reel at {abs(rate):.3f} m/s, over its "
+                              f"winch's {limits.max_speed_mps} m/s")
+        for pair, rate in zip(self.robot.pairs, rates, strict=True):
+            self.jogs.start(pair.truck, pair.winch, float(rate), request.duration_s)
+        return p.OperatorReply(ok=True, message=f"{what} for {request.duration_s} s from "
+                                                f"({', '.join(f'{v:.3f}' for v in position)}) m")
 
     # --- status --------------------------------------------------------------------------------
     def status(self) -> dict[str, Any]:

@@ -461,6 +461,13 @@ class HomeRequest(_Body, tag="home_request"):
     length_m: NonNegative
 
 
+class CartesianJogRequest(_Body, tag="cartesian_jog_request"):
+    """Jog the control point at velocity_mps (world frame) for duration_s: renewed while held, like a winch jog."""
+
+    velocity_mps: Vector3
+    duration_s: Annotated[float, msgspec.Meta(gt=0, le=1.0)]
+
+
 class InstallRobotRequest(_Body, tag="install_robot"):
     """Switch the running coordinator to another robot model with the same pairs (a calibrated robot file)."""
 
@@ -478,7 +485,7 @@ class TetherRequest(_Body, tag="tether_request"):
 OperatorRequest = (
     MoveRequest | PathRequest | StopRequest | EStopRequest | ResetRequest | StatusRequest | JogRequest | HomeRequest
     | TetherRequest
-    | InstallRobotRequest
+    | InstallRobotRequest | CartesianJogRequest
 )
 
 

@@ -8,6 +8,7 @@ sends) when the winch was told to move and to stop, and what dead-man time each 
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -18,6 +19,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer, wait_for
 
@@ -25,6 +27,7 @@ from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.jog import REQUEST_S, decode_keys
 from coordinator.errors import InputError
 from coordinator.keyjog import KeyRepeatLease, LeaseTiming
+from coordinator.kinematics import cable_rates
 from coordinator.robot import load_robot
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import protocol as p
@@ -32,6 +35,7 @@ from firmware_host.keys import generate_key_file
 
 RDCR = [sys.executable, "-c", "from coordinator.cli.main import main; main()"]
 RATE_MPS = 0.2
+START_M = (0.0, 0.0, 3.0)
 FIRST_S, REPEAT_S = 0.6, 0.2
 REPEAT_PERIOD_S = 0.04  # a terminal's auto-repeat, 25 Hz
 LATENCY_S = 0.5  # key -> CLI -> coordinator -> truck on a loaded 2-core machine, generously
@@ -85,13 +89,17 @@ def test_decode_keys() -> None:
 @dataclass
 class Rig:
     service: ServiceProcess
-    peer: TruckPeer
+    peers: dict[str, TruckPeer]
     leader: int
     follower: int
 
-    def jogs(self, after_s: float = -math.inf) -> list[tuple[float, p.Jog]]:
+    @property
+    def peer(self) -> TruckPeer:
+        return self.peers["t1"]
+
+    def jogs(self, after_s: float = -math.inf, truck: str = "t1") -> list[tuple[float, p.Jog]]:
         """(arrival in the truck's clock, Jog) the truck accepted since ``after_s``."""
-        return [(r.time_s, r.body) for r in self.peer.commands(p.Jog) if r.time_s >= after_s]
+        return [(r.time_s, r.body) for r in self.peers[truck].commands(p.Jog) if r.time_s >= after_s]
 
     def now_s(self) -> float:
         return self.peer.clock.now()
@@ -112,27 +120,36 @@ class Rig:
             deadline += REPEAT_PERIOD_S
         return last
 
-    def stop_after(self, after_s: float, timeout_s: float = 5.0) -> float:
+    def stop_after(self, after_s: float, timeout_s: float = 5.0, truck: str = "t1") -> float:
         """Arrival time of the first zero-rate jog after ``after_s``."""
-        stops = wait_for(lambda: [t for t, jog in self.jogs(after_s) if jog.rate_mps == 0.0], timeout_s,
+        stops = wait_for(lambda: [t for t, jog in self.jogs(after_s, truck) if jog.rate_mps == 0.0], timeout_s,
                          "the zero-rate jog that ends the hold")
         return stops[0]
+
+    def start(self, *flags: str) -> subprocess.Popen:
+        """`rdcr jog ...` with the pseudo-terminal as its stdin, once its terminal is switched."""
+        process = subprocess.Popen(
+            [*RDCR, "jog", *flags, "--rate", str(RATE_MPS), "--first-lease", str(FIRST_S), "--repeat-lease",
+             str(REPEAT_S), "--connect", self.service.endpoint, "--site-name", SITE_NAME, "--timeout", "20"],
+            stdin=self.follower, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        _read_until(process, "hold-jog ")
+        return process
 
 
 @pytest.fixture
 def rig(tmp_path: Path) -> Iterator[Rig]:
     keyring = generate_key_file(tmp_path / "keys.toml", "k1")
     service = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
-    peer = None
+    peers: dict[str, TruckPeer] = {}
     leader, follower = os.openpty()
     try:
-        peer = TruckPeer(service.endpoint, "t1", load_robot(ROBOT_FILE), (0.0, 0.0, 3.0), keyring)
+        for truck in ("t1", "t2", "t3"):
+            peers[truck] = TruckPeer(service.endpoint, truck, load_robot(ROBOT_FILE), START_M, keyring)
         with CoordinatorClient(service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester") as client:
-            wait_for(lambda: next(t for t in client.request(p.StatusRequest()).data["trucks"]
-                                  if t["name"] == "t1")["clock_uncertainty_s"] is not None, 20.0, "t1's clock")
-        yield Rig(service, peer, leader, follower)
+            wait_for(lambda: client.request(p.StatusRequest()).data["ready"], 30.0, "the fleet ready")
+        yield Rig(service, peers, leader, follower)
     finally:
-        if peer is not None:
+        for peer in peers.values():
             peer.close()
         service.kill()
         os.close(leader)
@@ -153,13 +170,8 @@ def _read_until(process: subprocess.Popen, text: str, timeout_s: float = 20.0) -
 @pytest.mark.timeout(90)
 def test_hold_to_jog_on_a_pseudo_terminal_moves_only_while_keys_repeat(rig: Rig) -> None:
     before = termios.tcgetattr(rig.follower)
-    process = subprocess.Popen(
-        [*RDCR, "jog", "t1/w1", "--hold", "--rate", str(RATE_MPS), "--first-lease", str(FIRST_S),
-         "--repeat-lease", str(REPEAT_S), "--connect", rig.service.endpoint, "--site-name", SITE_NAME,
-         "--timeout", "20"],
-        stdin=rig.follower, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    process = rig.start("t1/w1", "--hold")
     try:
-        _read_until(process, "hold-jog t1/w1")
         assert not termios.tcgetattr(rig.follower)[3] & termios.ECHO  # cbreak: keys unechoed, one by one
 
         # Held: a press, the terminal's first-repeat delay, then repeats for a second.
@@ -203,3 +215,33 @@ def test_hold_to_jog_on_a_pseudo_terminal_moves_only_while_keys_repeat(rig: Rig)
         if process.poll() is None:
             process.kill()
         process.wait(timeout=10)
+
+
+@pytest.mark.timeout(90)
+def test_cartesian_hold_jog_drives_every_pair_at_its_cable_rate_and_stops_on_release(rig: Rig) -> None:
+    robot = load_robot(ROBOT_FILE)
+    process = rig.start("--cartesian")
+    try:
+        pressed = rig.now_s()
+        last = rig.hold(b"\x1b[A", 0.45, 10)  # up arrow: +y (every pair's length changes)
+        expected = cable_rates(robot, np.array(START_M), np.array([0.0, RATE_MPS, 0.0]))[0]
+        for pair, rate in zip(robot.pairs, expected, strict=True):
+            shift_s = rig.peers[pair.truck].clock.now() - rig.now_s()  # t1's clock -> this truck's (no drift)
+            stopped = rig.stop_after(pressed + shift_s, truck=pair.truck)
+            moving = [jog.rate_mps for t, jog in rig.jogs(pressed + shift_s, pair.truck) if t < stopped]
+            assert moving and np.allclose(moving, rate, rtol=1e-6, atol=1e-9), (pair.key, moving, rate)
+            assert last + shift_s + REPEAT_S - 0.01 <= stopped <= last + shift_s + REPEAT_S + LATENCY_S
+        assert process.stdout.readline().startswith("moving +y at 0.2 m/s")
+        rig.type(b"q")
+        assert process.wait(timeout=20) == 0, process.stderr.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+        process.wait(timeout=10)
+    with CoordinatorClient(rig.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester") as client:
+        refused = client.request(p.CartesianJogRequest((0.0, 0.0, 5.0), 0.3))
+        assert not refused.ok and "exceeds the speed limit" in refused.message, refused.message
+        audit = [json.loads(line) for line in rig.service.audit_log.read_text().splitlines()]
+    jogs = [entry for entry in audit if entry["request"]["type"] == "cartesian_jog_request"]
+    assert all(entry["accepted"] for entry in jogs[:-1]) and not jogs[-1]["accepted"]
+    assert jogs[-2]["request"]["velocity_mps"] == [0.0, 0.0, 0.0]  # the release

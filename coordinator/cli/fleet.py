@@ -9,6 +9,7 @@
     rdcr home TRUCK/WINCH LENGTH
     rdcr jog TRUCK/WINCH RATE --for S
     rdcr jog TRUCK/WINCH --hold [--rate R]     hold + / - on the terminal (coordinator/cli/jog.py)
+    rdcr jog --cartesian [--rate R]            hold arrows / PgUp / PgDn: the control point
 
 Connection (every command): ``--connect ENDPOINT`` (env RDCR_CONNECT, default tcp/127.0.0.1:7447) and
 ``--site SITE.toml`` or ``--site-name NAME`` (env RDCR_SITE: a site file or a site name). Each command
@@ -202,7 +203,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     home.add_argument("length", metavar="LENGTH", type=finite_float, help="free length, metres")
     home.set_defaults(handler=_home)
     jog = subparsers.add_parser("jog", parents=[common], help="reel one winch for a while (dead-man lease)")
-    jog.add_argument("pair", metavar="TRUCK/WINCH", type=_pair)
+    jog.add_argument("pair", metavar="TRUCK/WINCH", type=_pair, nargs="?")
     jog.add_argument("rate", metavar="RATE", type=finite_float, nargs="?", help="m/s, positive pays out")
     jog.add_argument("--for", dest="duration", type=finite_float, help="seconds (<= 10)")
     add_hold_flags(jog)
@@ -265,11 +266,12 @@ def _home(args: argparse.Namespace) -> CommandResult:
 
 
 def _jog(args: argparse.Namespace) -> CommandResult:
-    if args.hold:
+    if args.hold or args.cartesian:
         with _client(args) as client:
             return hold_jog(args, client)
-    if args.rate is None or args.duration is None:
-        raise InputError("jog: give RATE and --for SECONDS (or --hold to jog while a key is held)")
+    if args.pair is None or args.rate is None or args.duration is None:
+        raise InputError("jog: give TRUCK/WINCH RATE --for SECONDS (or --hold / --cartesian to jog while a key "
+                         "is held)")
     truck, winch = args.pair
     return _simple(args, _body(p.JogRequest, truck=truck, winch=winch, rate_mps=args.rate, duration_s=args.duration))
 

@@ -1,14 +1,16 @@
-"""Hold-to-jog on a terminal: ``rdcr jog TRUCK/WINCH --hold [--rate R]``.
+"""Hold-to-jog on a terminal: ``rdcr jog TRUCK/WINCH --hold [--rate R]`` and ``rdcr jog --cartesian [--rate R]``.
 
 Keys (the terminal in cbreak mode: one key at a time, no echo; restored on exit):
 
-    + (or =)   pay out at R m/s while held        - (or _)   reel in at R m/s while held
-    any other key: stop                          q, Ctrl-C, Ctrl-D: stop and quit
+    winch:      + (or =) pays out at R m/s while held, - (or _) reels in
+    cartesian:  arrows move the control point in x (right/left) and y (up/down), PgUp/PgDn in z, at R m/s
+    any other key: stop                q, Ctrl-C, Ctrl-D: stop and quit
 
 A held key is inferred from the terminal's key repeats (``coordinator.keyjog``). While it is held, a
-``JogRequest`` of ``REQUEST_S`` is sent every ``REFRESH_S``, so the coordinator keeps the winch moving only
-while the requests keep coming; the coordinator's and the truck's own dead-man leases stop it if this
-program or its link dies. When the hold ends (silence, another key, quit) a zero-rate jog is sent at once.
+``JogRequest`` (or ``CartesianJogRequest``) of ``REQUEST_S`` is sent every ``REFRESH_S``, so the coordinator
+keeps the winches moving only while the requests keep coming; the coordinator's and the trucks' own
+dead-man leases stop them if this program or its link dies. When the hold ends (silence, another key,
+quit) a zero-rate jog is sent at once.
 A refused request (e-stop latched, a move running...) is shown once and the key ignored until released.
 """
 
@@ -157,37 +159,59 @@ def run_on_terminal(loop: HoldJog, fd: int, banner: str) -> dict[str, int]:
 
 def add_hold_flags(parser: argparse.ArgumentParser) -> None:
     """The hold-to-jog flags of ``rdcr jog``."""
-    parser.add_argument("--hold", action="store_true", help="jog while + or - is held down (terminal)")
+    parser.add_argument("--hold", action="store_true", help="jog TRUCK/WINCH while + or - is held down (terminal)")
+    parser.add_argument("--cartesian", action="store_true",
+                        help="jog the control point while an arrow or PgUp/PgDn is held down (terminal)")
     parser.add_argument("--rate", dest="hold_rate_mps", type=finite_float, default=DEFAULT_RATE_MPS,
-                        help="--hold: winch speed, m/s (default %(default)s)")
+                        help="--hold: winch speed; --cartesian: control point speed, m/s (default %(default)s)")
     parser.add_argument("--first-lease", type=finite_float, default=DEFAULT_FIRST_LEASE_S,
                         help="--hold: a first press moves this long, s (over the terminal's repeat delay)")
     parser.add_argument("--repeat-lease", type=finite_float, default=DEFAULT_REPEAT_LEASE_S,
                         help="--hold: each key repeat moves this long, s")
 
 
-def hold_jog(args: argparse.Namespace, client: Any) -> CommandResult:
-    """``rdcr jog TRUCK/WINCH --hold``: hold-to-jog one winch from this terminal."""
-    if args.pair is None:
-        raise InputError("jog --hold: which winch? give TRUCK/WINCH")
-    if not os.isatty(sys.stdin.fileno()):
-        raise InputError("jog --hold reads keys one at a time: run it on a terminal (stdin is not one)")
-    rate_mps = args.hold_rate_mps
-    if args.rate is not None or args.duration is not None:
-        raise InputError("jog --hold: give the speed as --rate R (no RATE or --for: the keys say how long)")
-    if not (0 < rate_mps <= 10.0):
-        raise InputError(f"--rate must be within (0, 10] m/s, got {rate_mps}")
-    lease = KeyRepeatLease(LeaseTiming(args.first_lease, args.repeat_lease))
-    truck, winch = args.pair
-    out = sys.stderr if args.json else sys.stdout
+CARTESIAN_KEYS = {"right": (0, 1.0), "left": (0, -1.0), "up": (1, 1.0), "down": (1, -1.0),
+                  "pgup": (2, 1.0), "pgdn": (2, -1.0)}
+
+
+def _winch_motions(truck: str, winch: str, rate_mps: float) -> tuple[dict[str, Motion], msgspec.Struct, str]:
     motions = {key: Motion(f"{'paying out' if sign > 0 else 'reeling in'} {truck}/{winch} at {rate_mps:g} m/s",
                            p.JogRequest(truck, winch, sign * rate_mps, REQUEST_S))
                for key, sign in (("+", 1.0), ("=", 1.0), ("-", -1.0), ("_", -1.0))}
-    client.wait_available()
-    client.timeout_s = REQUEST_TIMEOUT_S
     banner = (f"hold-jog {truck}/{winch}: hold + to pay out, - to reel in ({rate_mps:g} m/s); any other key "
               "stops, q quits")
-    loop = HoldJog(client, motions, p.JogRequest(truck, winch, 0.0, STOP_REQUEST_S), lease, out)
+    return motions, p.JogRequest(truck, winch, 0.0, STOP_REQUEST_S), banner
+
+
+def _cartesian_motions(speed_mps: float) -> tuple[dict[str, Motion], msgspec.Struct, str]:
+    motions = {}
+    for key, (axis, sign) in CARTESIAN_KEYS.items():
+        velocity = [0.0, 0.0, 0.0]
+        velocity[axis] = sign * speed_mps
+        motions[key] = Motion(f"moving {'+' if sign > 0 else '-'}{'xyz'[axis]} at {speed_mps:g} m/s",
+                              p.CartesianJogRequest((velocity[0], velocity[1], velocity[2]), REQUEST_S))
+    banner = (f"hold-jog of the control point ({speed_mps:g} m/s): arrows x/y, PgUp/PgDn z; any other key "
+              "stops, q quits")
+    return motions, p.CartesianJogRequest((0.0, 0.0, 0.0), STOP_REQUEST_S), banner
+
+
+def hold_jog(args: argparse.Namespace, client: Any) -> CommandResult:
+    """``rdcr jog TRUCK/WINCH --hold`` / ``rdcr jog --cartesian``: hold-to-jog from this terminal."""
+    if args.cartesian == (args.pair is not None):
+        raise InputError("jog: give TRUCK/WINCH --hold for one winch, or --cartesian (no winch) for the control point")
+    if args.rate is not None or args.duration is not None:
+        raise InputError("jog --hold/--cartesian: give the speed as --rate R (no RATE or --for: keys say how long)")
+    rate_mps = args.hold_rate_mps
+    if not (0 < rate_mps <= 10.0):
+        raise InputError(f"--rate must be within (0, 10] m/s, got {rate_mps}")
+    if not os.isatty(sys.stdin.fileno()):
+        raise InputError("jog --hold/--cartesian reads keys one at a time: run it on a terminal (stdin is not one)")
+    lease = KeyRepeatLease(LeaseTiming(args.first_lease, args.repeat_lease))
+    motions, stop, banner = _cartesian_motions(rate_mps) if args.cartesian else _winch_motions(*args.pair, rate_mps)
+    client.wait_available()
+    client.timeout_s = REQUEST_TIMEOUT_S
+    loop = HoldJog(client, motions, stop, lease, sys.stderr if args.json else sys.stdout)
     counts = run_on_terminal(loop, sys.stdin.fileno(), banner)
-    return CommandResult(counts, f"hold-jog of {truck}/{winch} ended: {counts['requests']} requests, "
+    what = "the control point" if args.cartesian else "/".join(args.pair)
+    return CommandResult(counts, f"hold-jog of {what} ended: {counts['requests']} requests, "
                                  f"{counts['refused']} refused")
