@@ -110,10 +110,12 @@ class TetherControl:
         age_s = view.telemetry_age_s
         return view.winch(winch) if age_s is not None and age_s <= self.config.telemetry_max_age_s else None
 
-    def _busy(self, view: TruckView, telemetry: p.WinchTelemetry | None) -> str:
-        """Why the tether counts as moving ("" when at rest)."""
-        if telemetry is not None and abs(telemetry.rate_mps) > self.config.moving_rate_mps:
-            return f"moving at {telemetry.rate_mps:+.3f} m/s"
+    def _busy(self, view: TruckView, winch: str) -> str:
+        """Why the tether counts as moving ("" when at rest). Last seen moving counts while its telemetry is stale."""
+        last = view.winch(winch)
+        if last is not None and abs(last.rate_mps) > self.config.moving_rate_mps:
+            stale = "" if self._telemetry(view, winch) is not None else f" (telemetry {view.telemetry_age_s:.1f} s old)"
+            return f"moving at {last.rate_mps:+.3f} m/s{stale}"
         if self._clock() < self._busy_until_s:
             return f"{self._action} in progress"
         return ""
@@ -163,7 +165,7 @@ class TetherControl:
             winch = self._winch_name(view)
         except Refusal:
             return []
-        busy = self._busy(view, self._telemetry(view, winch))
+        busy = self._busy(view, winch)
         return [f"tether {view.name}/{winch} is {busy}; wait for it or `rdcr tether stop`"] if busy else []
 
     # --- requests ------------------------------------------------------------------------------
@@ -198,7 +200,7 @@ class TetherControl:
         if telemetry.fault or faults:
             raise Refusal(f"{what} refused: the winch is faulted ({'; '.join(faults) or telemetry.fault}); "
                           f"`rdcr reset {self.agent}/{winch}` first")
-        busy = self._busy(view, telemetry)
+        busy = self._busy(view, winch)
         if busy:
             raise Refusal(f"{what} refused: the tether is {busy}; wait for it or `rdcr tether stop`")
         speed_mps = request.speed_mps or min(self.config.default_speed_mps, limits.max_speed_mps)
@@ -231,7 +233,7 @@ class TetherControl:
             return ""
         try:
             winch = self._winch_name(view)
-            if not self._busy(view, self._telemetry(view, winch)):
+            if not self._busy(view, winch):
                 return ""
             self._send(p.Hold(winch), "tether hold")
         except Refusal as error:
@@ -272,5 +274,5 @@ class TetherControl:
         if telemetry is not None:
             data.update(length_m=telemetry.length_m, rate_mps=telemetry.rate_mps, tension_n=telemetry.tension_n,
                         homed=telemetry.homed, fault=telemetry.fault)
-        data["busy"] = self._busy(view, telemetry)
+        data["busy"] = self._busy(view, winch)
         return data

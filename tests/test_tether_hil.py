@@ -141,7 +141,7 @@ def test_refusals_before_homing_and_bad_arguments(fleet, capsys):
 
 
 @pytest.mark.timeout(120)
-def test_lowering_until_the_daughter_rests_then_raising(fleet):
+def test_lowering_until_the_daughter_rests_then_raising(fleet, capsys):
     fleet, client = fleet
     hanging = _wait_payload(client, True, "the daughter hanging on the docked tether")
     tether = hanging["tether"]
@@ -160,6 +160,10 @@ def test_lowering_until_the_daughter_rests_then_raising(fleet):
     assert _tether_length_at_drive(fleet) - start_m == pytest.approx(LOWER_M, abs=0.01)
     assert resting["tether"]["payload_kg"] == 0.0
     assert resting["tether"]["platform_mass_kg"] == ROBOT_MASS_KG
+    capsys.readouterr()
+    assert run(["tether", "status", *_connection(fleet)]) == 0
+    shown = capsys.readouterr().out
+    assert "payload 0.0 kg (resting, tension): platform 50.0 kg" in shown and "at rest" in shown, shown
     plant = fleet.world_request({"query": "plant"})["plant"]
     assert plant["tethers"][0]["hanging"] is False
     # The estimator's model tensions carried the payload while it hung: pair tension scales with the weight.

@@ -3,6 +3,7 @@
     rdcr tether lower LENGTH [--speed V] [--wait]   pay out LENGTH metres
     rdcr tether raise LENGTH [--speed V] [--wait]   reel in LENGTH metres
     rdcr tether stop                                 ramp the tether to rest and hold
+    rdcr tether status                               length, tension, payload and the platform's mass
 
 Each sends one ``TetherRequest`` to the running coordinator (the connection flags and exit codes of the
 fleet commands: 0 accepted, 2 bad arguments, 3 refused, 4 no coordinator). ``--wait`` polls the status
@@ -25,7 +26,7 @@ _WAIT_LIMIT_S = 3600.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``tether lower|raise|stop``."""
+    """Add ``tether lower|raise|stop|status``."""
     common = _connection_flags()
     tether = subparsers.add_parser("tether", help="lower or raise the daughter robot on the tether")
     commands = tether.add_subparsers(dest="tether_command", metavar="SUBCOMMAND", parser_class=type(tether))
@@ -39,6 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         command.set_defaults(handler=_move, action=action)
     stop = commands.add_parser("stop", parents=[common], help="ramp the tether to rest and hold")
     stop.set_defaults(handler=_stop)
+    show = commands.add_parser("status", parents=[common], help="length, tension, payload, platform mass")
+    show.set_defaults(handler=_status)
 
 
 def _move(args: argparse.Namespace) -> CommandResult:
@@ -74,3 +77,26 @@ def _stop(args: argparse.Namespace) -> CommandResult:
     with _client(args) as client:
         reply = _checked(client.request(p.TetherRequest("stop")))
     return CommandResult(p.to_builtins(reply), reply.message)
+
+
+def _status(args: argparse.Namespace) -> CommandResult:
+    with _client(args) as client:
+        tether = _checked(client.request(p.StatusRequest())).data["tether"]
+    return CommandResult(tether, format_tether(tether))
+
+
+def format_tether(tether: dict[str, Any]) -> str:
+    """The tether's status in a few lines."""
+    if tether["agent"] is None:
+        return "no tether agent (rdcr-coordinator --tether-agent NAME)"
+    where = f"{tether['agent']}/{tether['winch'] or '?'}"
+    if tether["length_m"] is None:
+        return f"tether {where}: {'present' if tether['present'] else 'absent'}, no fresh telemetry"
+    lines = [f"tether {where}: {tether['length_m']:.3f} m, {tether['rate_mps']:+.3f} m/s, "
+             f"{tether['tension_n']:.0f} N, {'homed' if tether['homed'] else 'NOT HOMED'}"
+             f"{', ' + tether['busy'] if tether['busy'] else ', at rest'}",
+             f"payload {tether['payload_kg']:.1f} kg ({'carrying' if tether['carrying'] else 'resting'}, "
+             f"{tether['payload_source']}): platform {tether['platform_mass_kg']:.1f} kg "
+             f"(robot file {tether['robot_mass_kg']:.1f} kg)"]
+    lines += [f"fault: {text}" for text in [tether["fault"], *tether["faults"]] if text]
+    return "\n".join(lines)
