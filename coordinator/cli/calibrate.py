@@ -4,6 +4,7 @@
     rdcr calibrate gps ROBOT.toml SITE.toml --port URL --pair TRUCK/WINCH -o CALIBRATED.toml [--fixes N]
     rdcr calibrate suggest ROBOT.toml [MEASUREMENTS.toml] [--count N] [--site SITE.toml]
     rdcr calibrate align ROBOT.toml --heading TRUCK/WINCH=DEG ... [--at X Y Z]
+    rdcr calibrate guided ROBOT.toml MEASUREMENTS.toml [--site SITE.toml] ...   (coordinator/cli/guided.py)
 
 Outputs never replace an existing file (the input included). ``ground`` refuses to write when a point
 fails the outlier test, unless it is dropped (``--drop``) or accepted (``--accept-outliers``). This is
@@ -317,7 +318,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="where to quote the platform rotation (default: centre, 3 m up)")
     align.set_defaults(handler=_align)
 
+    from coordinator.cli.guided import add_guided_parser  # it imports this module's report writers
+
+    add_guided_parser(commands)
+
     def _missing(_: argparse.Namespace) -> CommandResult:
-        raise InputError("rdcr calibrate: choose a subcommand: ground, gps, suggest, align")
+        raise InputError("rdcr calibrate: choose a subcommand: ground, gps, suggest, align, guided")
 
     group.set_defaults(handler=_missing)
