@@ -27,12 +27,12 @@ import pytest
 import tomli_w
 from fleet_helpers import EXAMPLES, ROBOT_FILE, SITE_FILE, TRUCK_FILES, FleetRun
 
-from coordinator.calibration_guided import calibrated_robot_path
+from coordinator.calibration_guided import LengthReadingRefused, calibrated_robot_path, pair_lengths, read_pair_lengths
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.measurements import load_measurements
 from coordinator.robot import load_robot, save_robot
 from firmware_host import protocol as p
-from hil.fleet import HilFleet, all_homed, all_present, home_all, wait_status
+from hil.fleet import HilFleet, all_homed, all_present, home_all, start_move, wait_move_end, wait_status
 
 HEIGHT_M = 2.0
 REGION = "-2,-2 2,-2 2,2 -2,2"
@@ -216,10 +216,17 @@ def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_
         before, after = _pole_errors_m(robot_path, truth), _pole_errors_m(expected_output, truth)
         print(f"pole-top errors before {np.round(before * 1e3, 1)} mm, after {np.round(after * 1e3, 1)} mm")
         assert np.all(after < 0.25 * before), (before, after)
-        run.wait_ready()  # every truck confirmed the calibrated model: moves can start
+        # Every truck confirmed the calibrated model: moves start; no model is installed while one runs.
+        here = np.array(run.status()["estimate"]["position_m"])
+        move = start_move(run.client, p.MoveRequest(tuple(np.add(here, (0.2, 0.0, 0.0)).tolist()), speed_mps=SPEED_MPS))
+        assert move.ok, move.message
+        refused = run.client.request(p.InstallRobotRequest(robot_path.read_text()))
+        assert not refused.ok and f"install refused: move {move.move_id} is" in refused.message, refused.message
+        assert wait_move_end(run.client, move.move_id, 30.0)["state"] == "done"
+        assert run.status()["robot_hash"] == installed.model_hash()
         audit = [json.loads(line) for line in (run.fleet.workdir / "audit.jsonl").read_text().splitlines()]
         installs = [entry for entry in audit if entry["request"]["type"] == "install_robot"]
-        assert [entry["accepted"] for entry in installs] == [True, False, False, True]
+        assert [entry["accepted"] for entry in installs] == [True, False, False, True, False]
 
         # A scripted session resumes the file, solves, declines, and ends when its script does (exit 3).
         script = tmp_path / "script.txt"
@@ -238,3 +245,42 @@ def test_calibrated_robot_path_never_names_an_existing_file(tmp_path: Path) -> N
     first.with_suffix(".report.txt").write_text("")  # a report alone is enough to move on
     second = calibrated_robot_path(robot)
     assert second == tmp_path / "site-robot-calibrated-2.toml"
+
+
+def _status(**winch: object) -> dict:
+    """A coordinator status with three trucks at rest, homed and fresh; ``winch`` overrides t2/w1's fields."""
+    trucks = []
+    for number, name in enumerate(("t1", "t2", "t3")):
+        reading = {"winch": "w1", "length_m": 28.0 + number, "rate_mps": 0.0, "homed": True, "fault": ""}
+        if name == "t2":
+            reading.update(winch)
+        trucks.append({"name": name, "present": True, "absent_reason": "", "telemetry_age_s": 0.05,
+                       "winches": [reading]})
+    return {"move": None, "jogs": [], "trucks": trucks}
+
+
+def test_pair_lengths_are_read_in_file_order_only_from_homed_resting_fresh_winches() -> None:
+    robot = load_robot(ROBOT_FILE)
+    lengths, problems = pair_lengths(_status(), robot)
+    assert problems == [] and list(lengths) == robot.keys and lengths["t3/w1"] == 30.0
+    for fields, expected in (({"homed": False}, "t2/w1: winch not homed"),
+                             ({"rate_mps": 0.01}, "t2/w1: winch moving at +0.010 m/s"),
+                             ({"fault": "following_error"}, "t2/w1: fault following_error")):
+        assert any(expected in text for text in pair_lengths(_status(**fields), robot)[1]), (fields, expected)
+    stale = _status()
+    stale["trucks"][0]["telemetry_age_s"] = 2.0
+    stale["move"] = {"move_id": "m1", "state": "stopping"}
+    assert pair_lengths(stale, robot)[1] == ["move m1 is stopping",
+                                             "pair t1/w1: telemetry of t1 is 2.00 s old (limit 0.4 s)"]
+
+
+def test_read_pair_lengths_averages_and_refuses_a_swinging_platform() -> None:
+    robot = load_robot(ROBOT_FILE)
+    readings = iter([_status(length_m=29.0 + 0.0002 * k) for k in range(5)])
+    lengths = read_pair_lengths(lambda: next(readings), robot, period_s=0.0)
+    assert lengths["t2/w1"] == pytest.approx(29.0004)
+    swinging = iter([_status(length_m=29.0 + 0.001 * k) for k in range(5)])
+    with pytest.raises(LengthReadingRefused, match=r"t2/w1: its length changed by 4\.0 mm"):
+        read_pair_lengths(lambda: next(swinging), robot, period_s=0.0)
+    with pytest.raises(LengthReadingRefused, match="winch not homed"):
+        read_pair_lengths(lambda: _status(homed=False), robot, period_s=0.0)

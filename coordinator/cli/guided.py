@@ -248,7 +248,11 @@ class GuidedCalibration:
         body = p.MoveRequest(tuple(float(v) for v in target_m), speed_mps=self.speed_mps)
         reply = _checked(self.client.request(body))
         self.crew.say(reply.message)
-        move = _wait_for_move(self.client, reply.move_id)
+        try:
+            move = _wait_for_move(self.client, reply.move_id)
+        except KeyboardInterrupt:  # Ctrl-C while moving stops the move, not only this program
+            self.crew.say(_checked(self.client.request(p.StopRequest("guided calibration interrupted"))).message)
+            raise
         self.crew.say(f"move {reply.move_id} {move['state']}{': ' + move['reason'] if move['reason'] else ''}; "
                       f"{self._where()}")
 
@@ -433,6 +437,8 @@ def _guided(args: argparse.Namespace) -> CommandResult:
             raise InputError("--region: at least 3 vertices X,Y")
     if args.spacing_m <= 0:
         raise InputError(f"--spacing-m: must be > 0, got {args.spacing_m}")
+    if args.speed < 0:
+        raise InputError(f"--speed: must be >= 0 (0: the coordinator's limit), got {args.speed}")
     answers, echo = _answers(args)
     crew = Crew(answers, sys.stderr if args.json else sys.stdout, echo)
     with CoordinatorClient(args.connect, _site_name(args), timeout_s=args.timeout) as client:
