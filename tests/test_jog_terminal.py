@@ -8,6 +8,7 @@ sends) when the winch was told to move and to stop, and what dead-man time each 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -138,13 +139,20 @@ class Rig:
 
 @pytest.fixture
 def rig(tmp_path: Path) -> Iterator[Rig]:
+    with _rig(tmp_path, START_M) as setup:
+        yield setup
+
+
+@contextlib.contextmanager
+def _rig(tmp_path: Path, position_m: tuple[float, float, float]) -> Iterator[Rig]:
+    """A coordinator process, three truck peers holding the platform at ``position_m``, a pseudo-terminal."""
     keyring = generate_key_file(tmp_path / "keys.toml", "k1")
     service = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
     peers: dict[str, TruckPeer] = {}
     leader, follower = os.openpty()
     try:
         for truck in ("t1", "t2", "t3"):
-            peers[truck] = TruckPeer(service.endpoint, truck, load_robot(ROBOT_FILE), START_M, keyring)
+            peers[truck] = TruckPeer(service.endpoint, truck, load_robot(ROBOT_FILE), position_m, keyring)
         with CoordinatorClient(service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester") as client:
             wait_for(lambda: client.request(p.StatusRequest()).data["ready"], 30.0, "the fleet ready")
         yield Rig(service, peers, leader, follower)
@@ -245,3 +253,19 @@ def test_cartesian_hold_jog_drives_every_pair_at_its_cable_rate_and_stops_on_rel
     jogs = [entry for entry in audit if entry["request"]["type"] == "cartesian_jog_request"]
     assert all(entry["accepted"] for entry in jogs[:-1]) and not jogs[-1]["accepted"]
     assert jogs[-2]["request"]["velocity_mps"] == [0.0, 0.0, 0.0]  # the release
+
+
+@pytest.mark.timeout(60)
+def test_cartesian_jog_is_refused_where_it_would_leave_the_workspace(tmp_path: Path) -> None:
+    # 0.55 m inside the workspace's edge towards -y (t3's cables would go slack past it).
+    with _rig(tmp_path, (0.0, -13.2, 3.0)) as setup, CoordinatorClient(
+            setup.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester") as client:
+        outward = client.request(p.CartesianJogRequest((0.0, -0.5, 0.0), 1.0))  # 0.75 m ahead in 1.5 s
+        assert not outward.ok and outward.code == "refused_path" and "pair t3/w1" in outward.message, outward.message
+        assert not setup.jogs(truck="t3")
+        inward = client.request(p.CartesianJogRequest((0.0, 0.5, 0.0), 0.2))
+        assert inward.ok, inward.message
+        assert client.request(p.CartesianJogRequest((0.0, 0.0, 0.0), 0.05)).ok
+        for truck in ("t1", "t2", "t3"):
+            wait_for(lambda truck=truck: [j for _, j in setup.jogs(truck=truck) if j.rate_mps == 0.0], 5.0,
+                     f"the stop on {truck}")
