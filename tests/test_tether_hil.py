@@ -9,6 +9,7 @@ it lowers), then raising it off the ground again (payload back).
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -173,8 +174,11 @@ def test_lowering_until_the_daughter_rests_then_raising(fleet, capsys):
     measured = np.sum(hanging["estimate"]["measured_tension_n"]) / np.sum(resting["estimate"]["measured_tension_n"])
     assert measured == pytest.approx(ratio, rel=0.05)
 
-    reply = _request(client, "raise", LOWER_M, SPEED_MPS)
-    assert reply.ok, reply.message
+    capsys.readouterr()
+    assert run(["tether", "raise", str(LOWER_M), "--speed", str(SPEED_MPS), "--wait", "--json",
+                *_connection(fleet)]) == 0
+    waited = json.loads(capsys.readouterr().out)["tether"]  # --wait returns once the coordinator sees it at rest
+    assert waited["busy"] == "" and waited["length_m"] == pytest.approx(start_m, abs=0.01)
     lifted = _wait_payload(client, True, "the daughter lifted off the ground")
     assert _tether_length_at_drive(fleet) == pytest.approx(start_m, abs=0.01)
     assert lifted["tether"]["payload_kg"] == pytest.approx(DEFAULT_DAUGHTER_MASS_KG, abs=1.0)
