@@ -204,6 +204,7 @@ class Coordinator:
         move = self.runner.active()
         self.runner.pull_in(reason)
         self.jogs.stop_all()
+        self.tether.halt()
         if move is not None and move.authority_s is not None:
             deadline = move.authority_s
             while self.clock() < deadline:
