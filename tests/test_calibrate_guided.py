@@ -133,23 +133,30 @@ def _homed_fleet(workdir: Path) -> Iterator[FleetRun]:
 
 
 def _goto(session: Session, command: str = "goto") -> str:
-    """Move until the move is done. On the loaded machine a start may be refused for timing, or an emulated
-    drive may fall behind (a following-error fault stops the move): then reset, as the crew would, and retry."""
-    for _ in range(4):
+    """Move until the move is done. On the loaded machine a start may be refused or a move stopped for timing
+    (clock, stale telemetry), or an emulated drive may fall behind (a fault stops the move): then reset if
+    needed, as the crew would, and go again."""
+    for _ in range(5):
         text = session.answer(command)
         if " done" in text:
             return text
-        if "stopped: fault" in text or "refused: move refused: fault" in text:
+        if "fault" in text:
             assert "Reset sent" in session.answer("reset")
         else:
-            assert "refused" in text and any(word in text for word in TIMING), text
+            assert ("refused" in text or " stopped: " in text) and any(word in text for word in TIMING), text
         time.sleep(0.5)
     raise AssertionError(f"{command} never completed:\n{text}")
 
 
 def _record(session: Session, run: FleetRun) -> str:
     """Record a point: the mark is where the plant truly holds the control point, minus its height."""
-    text = session.answer("record")
+    for _ in range(5):
+        text = session.answer("record")
+        if "surveyed position of the mark" in text:
+            break
+        # A loaded machine may delay telemetry, or the platform may still settle: wait, record again.
+        assert "cannot read the pair lengths" in text and ("telemetry" in text or "changed by" in text), text
+        time.sleep(0.5)
     assert "surveyed position of the mark" in text, text
     mark = run.fleet.plant_position_m() - np.array([0.0, 0.0, HEIGHT_M])
     text = session.answer(" ".join(f"{v:.5f}" for v in mark))
