@@ -305,6 +305,9 @@ StatusCondition = Callable[[dict[str, Any]], Any]
 TIMING_REFUSALS = ("clock uncertainty", "clock not synchronised", "first chunks took", "telemetry",
                    "is moving at", "no position estimate")
 MOVE_END_STATES = ("stopped", "done", "failed")
+# Guards that a stall of a loaded machine (the world process or an agent starved for a few tenths of a
+# second) trips: right to trip, but not what a test or benchmark of something else is about.
+STALL_FAULTS = ("heartbeat", "following_error", "clock uncertainty", "telemetry", "missing_tpdo", "reset_failed")
 
 
 def status(client: CoordinatorClient) -> dict[str, Any]:
@@ -359,6 +362,23 @@ def bring_up(client: CoordinatorClient, robot: Robot, position_m: tuple[float, f
                 "every truck present with its clock synchronised", show)
     home_all(client, robot, position_m)
     return wait_status(client, all_homed, timeout_s, "homing of every winch", show)
+
+
+def wait_ready(client: CoordinatorClient, timeout_s: float = 90.0, max_resets: int = 3) -> tuple[dict[str, Any], int]:
+    """Wait until the fleet may move; a fault that a stall of a loaded machine trips (``STALL_FAULTS``) is
+    reset, at most ``max_resets`` times. The status and the number of resets; TimeoutError after the time."""
+    deadline = time.monotonic() + timeout_s
+    resets = 0
+    while True:
+        data = status(client)
+        if data["ready"]:
+            return data, resets
+        stalled = [fault for fault in data["faults"] if any(kind in fault for kind in STALL_FAULTS)]
+        if stalled and resets < max_resets and client.request(p.ResetRequest()).ok:
+            resets += 1
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"the fleet not ready within {timeout_s:.0f} s: {'; '.join(data['not_ready'])}")
+        time.sleep(0.1)
 
 
 def timing_refusal(reply: p.OperatorReply) -> bool:

@@ -25,12 +25,14 @@ from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
 from firmware_host.keys import Keyring, load_keyring
 from hil.fleet import (
+    STALL_FAULTS,
     HilFleet,
     all_present,
     bring_up,
     start_move,
     status,
     wait_move_end,
+    wait_ready,
     wait_status,
 )
 from hil.measure import Deviation, PlantLog, deviation_stats
@@ -56,10 +58,6 @@ REST_SPEED_MPS = 0.002
 # The coordinator's clock bound to start a move in these tests: the field's 1 ms is exceeded for tens of
 # seconds at a time when other test runs load this 2-core machine (the benchmark measures the real error).
 CLOCK_BOUND_MS = 3.0
-# Guards a stall of the loaded machine (the world process or an agent starved for a few tenths of a
-# second) trips; a test that is not about them resets and retries.
-STALL_FAULTS = ("heartbeat", "following_error", "clock uncertainty", "telemetry", "missing_tpdo", "reset_failed")
-STALL_RESETS = 3
 
 
 @dataclass
@@ -143,20 +141,11 @@ class FleetRun:
         return time.monotonic() + view["clock_offset_s"]
 
     def wait_ready(self, timeout_s: float = 90.0) -> dict[str, Any]:
-        """Wait until the fleet may move; faults a stall of the loaded machine tripped are reset (a guard
-        that trips on a stall is right to, but it is not what the test is about)."""
-        deadline = time.monotonic() + timeout_s
-        resets = 0
-        while True:
-            data = self.status()
-            if data["ready"]:
-                return data
-            stalled = [fault for fault in data["faults"] if any(kind in fault for kind in STALL_FAULTS)]
-            if stalled and resets < STALL_RESETS and self.client.request(p.ResetRequest()).ok:
-                resets += 1
-            if time.monotonic() > deadline:
-                raise AssertionError(f"the fleet not ready within {timeout_s} s: {'; '.join(data['not_ready'])}")
-            time.sleep(0.1)
+        """Wait until the fleet may move, resetting faults a stall of the loaded machine tripped."""
+        try:
+            return wait_ready(self.client, timeout_s)[0]
+        except TimeoutError as error:
+            raise AssertionError(str(error)) from None
 
     def move_under_way(self, fraction: float = 0.3, attempts: int = 3) -> MoveRun:
         """A move that has run ``fraction`` of its time; one a stall-tripped guard stopped first is retried."""

@@ -1,0 +1,384 @@
+"""Benchmark of the whole fleet on the multi-process HIL: tracking, stops, latencies, clocks and stalls.
+
+    python -m benchmarks.bench_fleet [--seconds 180] [--cycle-hz 250] [--plant-hz 250]
+
+Three truck agents, the coordinator and the world (drives + plant) run as their own processes on real
+Zenoh over loopback, the trucks' clocks skewed (t2 +50 ms/+80 ppm, t3 -50 ms/-60 ppm). Everything about
+where the platform went is read from the plant's log (the physical truth), never from the estimate:
+
+- plan latency: the move request's round trip at the client (planning, chunking and the first chunks and
+  authority sent before the reply) and the service's own planning time (``plan_s`` of the reply);
+- path deviation (RMS / p99 / max) from the straight segment, during moves at 0.5 and 1 m/s and during
+  each kind of stop at 1 m/s: operator stop, e-stop, drive fault, link cut, coordinator SIGKILL (from the
+  move's start until the platform rests);
+- stop latency: request / injection -> every truck's winch decelerating. E-stop: each truck ramps from the
+  instant it latches the e-stop (its agent's log line, 1 ms resolution), its next control cycle samples the
+  ramp: latency = the latest truck's latch - request + one cycle. A stop the coordinator decides (operator
+  stop, fault, lost truck) pulls authority in to the same instant for every truck, ``stop_lead_s`` after it
+  acts: latency = its log line - request / injection + stop_lead_s. (The plant log, sampled asynchronously
+  to three 100-250 Hz cycles, sees each winch move in steps of a cycle: too coarse to time a smooth ramp's
+  onset to a few ms.);
+- clock-offset error: the coordinator's estimate against a direct exchange of the benchmark with each
+  truck's clock (over loopback, lowest of 30 round trips, which brackets the truth within half its delay);
+- stalls: the worst gap between plant steps (the world process stalled), for every phase.
+
+Goals: path deviation < 2 mm RMS and < 5 mm p99 at 1 m/s including stops; clock-offset error < 1 ms;
+e-stop to every winch decelerating p99 < 20 ms. The trials of e-stop and fault repeat while ``--seconds``
+lasts (at least ``--min-trials`` each); p99 of fewer than 100 trials is their maximum.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime
+import json
+import signal
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.common import write_results
+from coordinator.cli.fleet import CoordinatorClient
+from coordinator.clocksync import request_clock_sample
+from coordinator.motion import MotionConfig
+from coordinator.robot import load_robot
+from coordinator.zenoh_session import open_session
+from firmware_host import protocol as p
+from hil.fleet import HilFleet, all_present, bring_up, start_move, status, wait_move_end, wait_ready, wait_status
+from hil.measure import Deviation, PlantLog, deviation_stats
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLES = ROOT / "examples"
+START_M = (0.0, 0.0, 3.0)
+ENDS_M = (np.array([-1.6, -0.6, 2.9]), np.array([1.6, 0.6, 3.2]))  # 3.4 m: cruises ~1.4 s at 1 m/s
+CLOCK_OFFSETS_S = {"t1": 0.0, "t2": 0.050, "t3": -0.050}
+CLOCK_DRIFTS_PPM = {"t1": 0.0, "t2": 80.0, "t3": -60.0}
+STOP_AT_PROGRESS = 0.5  # mid-cruise
+STOP_LEAD_S = MotionConfig().stop_lead_s  # a pulled-in authority ends this long after the coordinator acts
+GOALS = {"deviation_rms_mm": 2.0, "deviation_p99_mm": 5.0, "clock_error_ms": 1.0, "estop_p99_ms": 20.0}
+
+
+def log_times_s(path: Path, text: str) -> list[float]:
+    """Wall-clock times (s) of the log lines containing ``text`` (Python logging's local asctime, 1 ms)."""
+    times = []
+    for line in path.read_text().splitlines():
+        if text in line:
+            with contextlib.suppress(ValueError):
+                stamp = datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f")
+                times.append(stamp.timestamp())
+    return times
+
+
+def first_after_s(times_s: list[float], event_s: float) -> float | None:
+    """The first time at or after ``event_s`` (1 ms of log resolution allowed), or None."""
+    later = [t for t in times_s if t >= event_s - 1e-3]
+    return min(later) if later else None
+
+
+def reference_offsets_s(fleet: HilFleet, exchanges: int = 30) -> dict[str, tuple[float, float]]:
+    """Per truck: (offset truck - monotonic, half the delay) of the lowest-delay direct exchange."""
+    outbox = p.Outbox("bench-fleet-clock")
+    session = open_session(connect=[fleet.endpoint], mode="client")
+    try:
+        result = {}
+        for truck in CLOCK_OFFSETS_S:
+            key = p.truck_key(fleet.site_name, truck, "clock")
+            samples = [s for s in (request_clock_sample(session, key, outbox, time.monotonic)
+                                   for _ in range(exchanges)) if s is not None]
+            best = min(samples, key=lambda s: s.delay_s)
+            result[truck] = (best.offset_s, best.delay_s / 2)
+        return result
+    finally:
+        session.close()
+
+
+@dataclass
+class Trial:
+    """One measured move (and its stop, if any)."""
+
+    kind: str
+    speed_mps: float
+    deviation: Deviation
+    plan_round_trip_s: float
+    plan_s: float
+    worst_plant_gap_s: float
+    latency_s: float | None = None  # event -> every truck's winch decelerating
+    truck_latency_s: list[float | None] = field(default_factory=list)
+    state: str = ""
+    reason: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "speed_mps": self.speed_mps, **self.deviation.as_mm(),
+                "plan_round_trip_ms": self.plan_round_trip_s * 1e3, "plan_ms": self.plan_s * 1e3,
+                "worst_plant_gap_ms": self.worst_plant_gap_s * 1e3,
+                "latency_ms": None if self.latency_s is None else self.latency_s * 1e3,
+                "truck_latency_ms": [None if v is None else v * 1e3 for v in self.truck_latency_s],
+                "state": self.state, "reason": self.reason}
+
+
+class FleetBench:
+    """Runs the trials on one fleet."""
+
+    def __init__(self, fleet: HilFleet, client: CoordinatorClient) -> None:
+        self.fleet = fleet
+        self.client = client
+        self.log = PlantLog(fleet.plant_log_path)
+        self.trials: list[Trial] = []
+        self.notes: list[str] = []
+        self.stall_resets = 0
+
+    def wait_rest(self, timeout_s: float = 20.0, window_s: float = 0.3) -> np.ndarray:
+        deadline = time.monotonic() + timeout_s
+        previous = self.fleet.plant_position_m()
+        while time.monotonic() < deadline:
+            time.sleep(window_s)
+            here = self.fleet.plant_position_m()
+            if np.linalg.norm(here - previous) < 0.002 * window_s:
+                return here
+            previous = here
+        raise TimeoutError("the platform did not come to rest")
+
+    def ensure_ready(self) -> None:
+        """Wait until the fleet is ready; faults a stall of the loaded machine tripped are reset (noted)."""
+        _, resets = wait_ready(self.client, 120.0)
+        if resets:
+            self.notes.append(f"{time.strftime('%H:%M:%S')}: {resets} reset(s) of stall-tripped faults")
+            self.stall_resets += resets
+
+    def _start(self, target_m: np.ndarray, speed_mps: float) -> tuple[p.OperatorReply, float]:
+        self.ensure_ready()
+        began = time.perf_counter()  # the round trip includes one status request (start_move checks ready)
+        reply = start_move(self.client, p.MoveRequest(tuple(target_m.tolist()), speed_mps=speed_mps),
+                           on_refusal=lambda attempt, refused: self.notes.append(f"start retried: {refused.message}"))
+        round_trip_s = time.perf_counter() - began
+        if not reply.ok:
+            raise RuntimeError(f"move refused: {reply.message}")
+        return reply, round_trip_s
+
+    def to_nearer_end(self, speed_mps: float) -> None:
+        """Reposition (not measured) so that the next move runs the whole segment."""
+        here = self.fleet.plant_position_m()
+        near = min(ENDS_M, key=lambda end: float(np.linalg.norm(end - here)))
+        if np.linalg.norm(near - here) > 0.02:
+            reply, _ = self._start(near, speed_mps)
+            wait_move_end(self.client, reply.move_id, 60.0)
+            self.wait_rest()
+
+    def trial(self, kind: str, speed_mps: float, event: Callable[[], None] | None = None,
+              latency: Callable[[float], tuple[float | None, list[float | None]]] | None = None,
+              recover: Callable[[], None] | None = None) -> Trial:
+        """A full-segment move at ``speed_mps``; ``event`` (at mid-cruise) stops it, ``latency(event_s)``
+        times the stop, ``recover`` makes the fleet ready again. A move that a stall-tripped guard stopped
+        before the event is noted and tried again (up to 3 times)."""
+        for _ in range(3):
+            self.to_nearer_end(speed_mps)
+            here = self.fleet.plant_position_m()
+            target = max(ENDS_M, key=lambda end: float(np.linalg.norm(end - here)))
+            mark = self.log.mark()
+            reply, round_trip_s = self._start(target, speed_mps)
+            if event is None:
+                break
+            data = wait_status(self.client, lambda d: d["move"]["state"] != "running"
+                               or d["move"]["progress"] >= STOP_AT_PROGRESS, 30.0, "mid-cruise", period_s=0.01)
+            if data["move"]["state"] == "running":
+                break
+            self.notes.append(f"{kind}: move stopped before the event ({data['move']['reason']}); tried again")
+            wait_move_end(self.client, reply.move_id, 60.0)
+            self.wait_rest()
+        else:
+            raise RuntimeError(f"{kind}: no move reached mid-cruise in 3 attempts")
+        event_s, state, reason = None, "", ""
+        if event is not None:
+            event_s = time.time()
+            event()
+        if kind != "coordinator SIGKILL":
+            end = wait_move_end(self.client, reply.move_id, 60.0)
+            state, reason = end["state"], end["reason"]
+        self.wait_rest()
+        records = self.log.since(mark)
+        segment = np.vstack([np.array(reply.data["start_m"]), target])
+        result = Trial(kind, speed_mps, deviation_stats(records.position_m, segment), round_trip_s,
+                       reply.data["plan_s"], records.worst_gap_s(), state=state, reason=reason)
+        if event_s is not None and latency is not None:
+            result.latency_s, result.truck_latency_s = latency(event_s)
+        if recover is not None:
+            recover()
+        self.trials.append(result)
+        return result
+
+    # --- events and recoveries -------------------------------------------------------------------
+    def reset(self) -> None:
+        reply = self.client.request(p.ResetRequest())
+        if not reply.ok:
+            raise RuntimeError(f"reset refused: {reply.message}")
+        self.ensure_ready()
+
+    def operator_stop(self) -> None:
+        self.client.request(p.StopRequest(reason="bench"))
+
+    def estop(self) -> None:
+        self.client.request(p.EStopRequest(reason="bench"))
+
+    def drive_fault(self) -> None:
+        self.fleet.world_request({"truck": "t3", "winch": "w1", "fault": "drive_fault", "params": {"code": 0x2310}})
+
+    def link_cut(self) -> None:
+        self.fleet.proxies["t2"].cut()
+
+    def latch_latency(self, event_s: float) -> tuple[float | None, list[float | None]]:
+        """Request -> every truck on its e-stop ramp: each agent's latch log line, plus one control cycle."""
+        per_truck = []
+        for truck in CLOCK_OFFSETS_S:
+            log_path = self.fleet.processes[f"agent-{truck}"].log_path
+            latched_s = first_after_s(log_times_s(log_path, "e-stop latched"), event_s)
+            per_truck.append(None if latched_s is None else latched_s - event_s + 1.0 / self.fleet.cycle_hz)
+        return (None if None in per_truck else max(per_truck)), per_truck  # type: ignore[type-var]
+
+    def pull_in_latency(self, event_s: float) -> tuple[float | None, list[float | None]]:
+        """Event -> the pulled-in authority every truck ramps from: the coordinator's log line + stop lead."""
+        log_path = self.fleet.processes["coordinator"].log_path
+        pulled_s = first_after_s(log_times_s(log_path, "stopping on its path"), event_s)
+        return (None if pulled_s is None else pulled_s - event_s + STOP_LEAD_S), []
+
+    def restore_link(self) -> None:
+        self.fleet.proxies["t2"].restore()
+        wait_status(self.client, lambda data: all_present(data, self.fleet.max_clock_uncertainty_ms * 1e-3), 60.0,
+                    "t2 back")
+        if status(self.client)["faults"]:
+            self.reset()
+
+    def kill_coordinator(self) -> None:
+        self.fleet.kill("coordinator", signal.SIGKILL)
+
+    def restart_coordinator(self) -> None:
+        self.client.close()
+        self.fleet.restart("coordinator")
+        self.client = CoordinatorClient(self.fleet.endpoint, self.fleet.site_name, timeout_s=20.0, sender="bench")
+        self.ensure_ready()
+
+
+def _stats_ms(values: list[float]) -> dict[str, float | int | None]:
+    if not values:
+        return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
+    array = np.array(values) * 1e3
+    return {"n": len(values), "p50_ms": float(np.percentile(array, 50)), "p99_ms": float(np.percentile(array, 99)),
+            "max_ms": float(array.max())}
+
+
+def _pooled_deviation(trials: list[Trial]) -> dict[str, float]:
+    """RMS over every sample of the trials, worst p99 and max."""
+    samples = sum(t.deviation.samples for t in trials)
+    rms = np.sqrt(sum(t.deviation.rms_m**2 * t.deviation.samples for t in trials) / samples)
+    return {"rms_mm": float(rms * 1e3), "p99_mm": max(t.deviation.p99_m for t in trials) * 1e3,
+            "max_mm": max(t.deviation.max_m for t in trials) * 1e3, "trials": len(trials)}
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The benchmark's table."""
+    lines = [f"fleet HIL: 3 trucks, control cycle {report['cycle_hz']:g} Hz, plant {report['plant_hz']:g} Hz, "
+             f"{report['wall_s']:.0f} s", "",
+             f"{'phase':<28}{'n':>3}{'RMS mm':>9}{'p99 mm':>9}{'max mm':>9}{'latency ms p50/max':>22}"
+             f"{'plant gap ms':>14}  state"]
+    for trial in report["trials"]:
+        latency = "-" if trial["latency_ms"] is None else f"{trial['latency_ms']:.1f}"
+        lines.append(f"{trial['kind'] + ' @' + format(trial['speed_mps'], 'g') + ' m/s':<28}{1:>3}"
+                     f"{trial['rms_mm']:>9.2f}{trial['p99_mm']:>9.2f}{trial['max_mm']:>9.2f}{latency:>22}"
+                     f"{trial['worst_plant_gap_ms']:>14.1f}  {trial['state']}")
+    lines.append("")
+    for name, value in report["summary"].items():
+        lines.append(f"{name}: {json.dumps(value)}")
+    return "\n".join(lines)
+
+
+def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock_bound_ms: float,
+        workdir: Path) -> dict[str, Any]:
+    """Run the benchmark on a new fleet; every process ends before it returns."""
+    began = time.monotonic()
+    fleet = HilFleet(EXAMPLES / "paper-triangle.toml", [EXAMPLES / f"truck-t{i}.toml" for i in (1, 2, 3)],
+                     EXAMPLES / "site-paper.toml", workdir, START_M, CLOCK_OFFSETS_S, CLOCK_DRIFTS_PPM,
+                     cycle_hz=cycle_hz, plant_hz=plant_hz, max_clock_uncertainty_ms=clock_bound_ms, max_speed_mps=1.0)
+    with fleet:
+        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="bench")
+        bench = FleetBench(fleet, client)
+        try:
+            bring_up(client, load_robot(fleet.robot_path), START_M, max_uncertainty_s=clock_bound_ms * 1e-3)
+            up_s = time.monotonic() - began
+            for speed in (0.5, 1.0):
+                for _ in range(2):
+                    bench.trial("move", speed)
+            references = reference_offsets_s(fleet)
+            estimates = {t["name"]: (t["clock_offset_s"], t["clock_uncertainty_s"]) for t in status(client)["trucks"]}
+            clock = {truck: {"error_ms": abs(estimates[truck][0] - ref) * 1e3, "reference_half_delay_ms": half * 1e3,
+                             "claimed_uncertainty_ms": estimates[truck][1] * 1e3}
+                     for truck, (ref, half) in references.items()}
+            repeated = {"e-stop": (bench.estop, bench.latch_latency),
+                        "drive fault": (bench.drive_fault, bench.pull_in_latency)}
+            bench.trial("operator stop", 1.0, bench.operator_stop, bench.pull_in_latency)
+            for kind, (event, latency) in repeated.items():
+                bench.trial(kind, 1.0, event, latency, bench.reset)
+            bench.trial("link cut", 1.0, bench.link_cut, bench.pull_in_latency, bench.restore_link)
+            bench.trial("coordinator SIGKILL", 1.0, bench.kill_coordinator, None, bench.restart_coordinator)
+            count = dict.fromkeys(repeated, 1)
+            while (time.monotonic() - began < seconds - 15.0) or min(count.values()) < min_trials:
+                kind = min(count, key=count.__getitem__)
+                bench.trial(kind, 1.0, *repeated[kind], bench.reset)
+                count[kind] += 1
+        finally:
+            bench.client.close()
+    trials = bench.trials
+    at_1 = [t for t in trials if t.speed_mps == 1.0]
+    estops = [t.latency_s for t in trials if t.kind == "e-stop" and t.latency_s is not None]
+    faults = [t.latency_s for t in trials if t.kind == "drive fault" and t.latency_s is not None]
+    plan_trips = [t.plan_round_trip_s for t in trials]
+    deviation_1 = _pooled_deviation(at_1)
+    summary = {
+        "plan latency (client round trip)": _stats_ms(plan_trips),
+        "plan latency (service planning)": _stats_ms([t.plan_s for t in trials]),
+        "deviation moves @0.5 m/s": _pooled_deviation([t for t in trials if t.kind == "move" and t.speed_mps == 0.5]),
+        "deviation moves @1 m/s": _pooled_deviation([t for t in at_1 if t.kind == "move"]),
+        "deviation @1 m/s incl. stops": deviation_1,
+        "e-stop -> every winch decelerating": _stats_ms(estops),
+        "drive fault -> every winch on the pulled-in ramp": _stats_ms(faults),
+        "operator stop -> every winch on the pulled-in ramp": _stats_ms(
+            [t.latency_s for t in trials if t.kind == "operator stop" and t.latency_s is not None]),
+        "clock offset error": clock,
+        "worst plant step gap ms": max(t.worst_plant_gap_s for t in trials) * 1e3,
+        "agent worst stall": "not reported by the agents over the fleet link",
+        "goals": {
+            "deviation RMS < 2 mm @1 m/s incl. stops": deviation_1["rms_mm"] < GOALS["deviation_rms_mm"],
+            "deviation p99 < 5 mm @1 m/s incl. stops": deviation_1["p99_mm"] < GOALS["deviation_p99_mm"],
+            "clock offset error < 1 ms": all(c["error_ms"] < GOALS["clock_error_ms"] for c in clock.values()),
+            "e-stop p99 < 20 ms": bool(estops) and _stats_ms(estops)["p99_ms"] < GOALS["estop_p99_ms"],
+        },
+        "startup_s": up_s,
+        "stall resets": bench.stall_resets,
+        "notes": bench.notes,
+    }
+    return {"cycle_hz": cycle_hz, "plant_hz": plant_hz, "clock_bound_ms": clock_bound_ms,
+            "wall_s": time.monotonic() - began, "trials": [t.as_dict() for t in trials], "summary": summary,
+            "workdir": str(workdir)}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_fleet", description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=180.0, help="run time budget (default %(default)s s)")
+    parser.add_argument("--cycle-hz", type=float, default=250.0, help="agents' control cycle (default %(default)s)")
+    parser.add_argument("--plant-hz", type=float, default=250.0, help="plant step rate (default %(default)s)")
+    parser.add_argument("--min-trials", type=int, default=3, help="e-stop and fault trials at least (default 3)")
+    parser.add_argument("--clock-bound-ms", type=float, default=1.0,
+                        help="the coordinator's clock bound to start a move (default the field's %(default)s ms)")
+    parser.add_argument("--workdir", type=Path, default=None, help="logs (default: a new temp folder)")
+    args = parser.parse_args(argv)
+    workdir = args.workdir or Path(tempfile.mkdtemp(prefix="rdcr-bench-fleet-"))
+    report = run(args.seconds, args.cycle_hz, args.plant_hz, args.min_trials, args.clock_bound_ms, workdir)
+    print(format_report(report))
+    print(f"results: {write_results('fleet', [], extra=report)}")
+
+if __name__ == "__main__":
+    main()
