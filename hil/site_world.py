@@ -61,7 +61,9 @@ class SiteWorld:
         self._rated_nm = [int(drive.read(0x6076)) / 1000.0 for drive, _ in self._pairs]
         self.tethers = [TetherLoad(self.world.drive(config.truck_id, name), CableModel(winch.drum), daughter_mass_kg)
                         for config in configs for name, winch in config.winches.items() if winch.role == "tether"]
+        self.plant.payload_n = sum(tether.apply(float(start_position_m[2])) for tether in self.tethers)
         self.state: PlantState = self.plant.settle(start_lengths)
+        self._tether_reports = [tether.report() for tether in self.tethers]  # of the same step as ``state``
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="hil-plant", daemon=True)
@@ -79,8 +81,9 @@ class SiteWorld:
         for (drive, model), tension_n, rated_nm in zip(self._pairs, state.pair_tension_n, self._rated_nm,
                                                        strict=True):
             drive.set_load_torque(model.torque_nm(float(tension_n), drive.motor_counts) / rated_nm * 1000.0)
+        reports = [tether.report() for tether in self.tethers]
         with self._lock:
-            self.state = state
+            self.state, self._tether_reports = state, reports
         if self._plant_log is not None:
             self._plant_log.write(json.dumps({"t_s": time.time(), "position_m": state.position_m.tolist(),
                                               "tension_n": state.pair_tension_n.tolist(),
@@ -101,9 +104,9 @@ class SiteWorld:
     def plant_report(self) -> dict[str, Any]:
         """The platform's true state, for tests and benchmarks."""
         with self._lock:
-            state = self.state
+            state, tethers = self.state, self._tether_reports
         return {"position_m": state.position_m.tolist(), "pair_tension_n": state.pair_tension_n.tolist(),
-                "slack": state.slack.tolist(), "tethers": [tether.report() for tether in self.tethers]}
+                "slack": state.slack.tolist(), "tethers": tethers}
 
     def stop(self) -> None:
         """Stop the plant and power off every drive."""
