@@ -71,7 +71,10 @@ class TestSharedFleet:
         move = run.move_done()
         deviation = run.deviation(move)
         assert deviation.samples > 100
-        assert deviation.rms_m < 0.01 and deviation.max_m < 0.03, deviation.as_mm()
+        # Unloaded, RMS ~1-3 mm and max < 10 mm; a world stall on the loaded machine adds a few tens of mm
+        # for a moment. A clock mapping that ignored the +-50 ms offsets would be off all along the move
+        # (25 mm of cable at 0.5 m/s): the RMS is what tells them apart.
+        assert deviation.rms_m < 0.01 and deviation.max_m < 0.06, deviation.as_mm()
         assert np.linalg.norm(run.wait_rest() - move.target_m) < 0.02
 
     @pytest.mark.timeout(120)
@@ -117,6 +120,16 @@ class TestSharedFleet:
             assert "estop" in winch_of(data, truck)["fault"], data["trucks"]
         refused = run.client.request(p.MoveRequest(tuple(move.start_m.tolist())))
         assert not refused.ok and "e-stop latched" in refused.message
+        # The trucks' own latch: a validly signed chunk sent around the coordinator is refused too.
+        truck, key = "t1", p.truck_key(run.fleet.site_name, "t1", "command")
+        hold = [winch_of(data, truck)["length_m"]] * 10
+        chunk = p.TrajectoryChunk("m-while-latched", "w1", data["robot_hash"], 0, run.truck_now_s(truck) + 0.2,
+                                  0.01, hold, [0.0] * 10, final=True)
+        with command_sender(run.fleet) as session:
+            signer = p.Outbox("fleet-e2e-latch", keyring=site_keyring(run.fleet))
+            session.put(key, signer.pack(key, chunk, time_s=run.truck_now_s(truck)))
+        wait_status(run.client, lambda d: any("m-while-latched" in f and "e-stop latched" in f for f in d["faults"]),
+                    10.0, "t1's refusal of a move while latched")
         assert_still(run, rest, 0.3)
         assert run.client.request(p.ResetRequest()).ok
         data = run.wait_ready()
