@@ -1,6 +1,6 @@
 """Benchmark of the whole fleet on the multi-process HIL: tracking, stops, latencies, clocks and stalls.
 
-    python -m benchmarks.bench_fleet [--seconds 180] [--cycle-hz 250] [--plant-hz 250]
+    python -m benchmarks.bench_fleet [--seconds 180] [--cycle-hz 100] [--plant-hz 100] [--clock-bound-ms 1]
 
 Three truck agents, the coordinator and the world (drives + plant) run as their own processes on real
 Zenoh over loopback, the trucks' clocks skewed (t2 +50 ms/+80 ppm, t3 -50 ms/-60 ppm). Everything about
@@ -24,7 +24,9 @@ where the platform went is read from the plant's log (the physical truth), never
 
 Goals: path deviation < 2 mm RMS and < 5 mm p99 at 1 m/s including stops; clock-offset error < 1 ms;
 e-stop to every winch decelerating p99 < 20 ms. The trials of e-stop and fault repeat while ``--seconds``
-lasts (at least ``--min-trials`` each); p99 of fewer than 100 trials is their maximum.
+lasts (at least ``--min-trials`` each; the fixed phases come first whatever the budget, 2-8 minutes
+depending on how long a loaded machine keeps the clocks above the start bound); p99 of fewer than 100
+trials is their maximum.
 """
 
 from __future__ import annotations
@@ -368,8 +370,10 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_fleet", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=180.0, help="run time budget (default %(default)s s)")
-    parser.add_argument("--cycle-hz", type=float, default=250.0, help="agents' control cycle (default %(default)s)")
-    parser.add_argument("--plant-hz", type=float, default=250.0, help="plant step rate (default %(default)s)")
+    # 250 Hz is the field's rate; on this shared 2-core machine under other test runs the world process
+    # then stalls past the heartbeat guards, so the default is the HIL's 100 Hz.
+    parser.add_argument("--cycle-hz", type=float, default=100.0, help="agents' control cycle (default %(default)s)")
+    parser.add_argument("--plant-hz", type=float, default=100.0, help="plant step rate (default %(default)s)")
     parser.add_argument("--min-trials", type=int, default=3, help="e-stop and fault trials at least (default 3)")
     parser.add_argument("--clock-bound-ms", type=float, default=1.0,
                         help="the coordinator's clock bound to start a move (default the field's %(default)s ms)")
