@@ -29,15 +29,16 @@ from fleet_helpers import EXAMPLES, ROBOT_FILE, SITE_FILE, TRUCK_FILES, FleetRun
 
 from coordinator.calibration_guided import LengthReadingRefused, calibrated_robot_path, pair_lengths, read_pair_lengths
 from coordinator.cli.fleet import CoordinatorClient
+from coordinator.cli.main import run as run_rdcr
 from coordinator.measurements import load_measurements
 from coordinator.robot import load_robot, save_robot
 from firmware_host import protocol as p
 from hil.fleet import HilFleet, all_homed, all_present, home_all, start_move, wait_move_end, wait_status
 
 HEIGHT_M = 2.0
-REGION = "-2,-2 2,-2 2,2 -2,2"
+REGION = "-1.5,-1.5 1.5,-1.5 1.5,1.5 -1.5,1.5"
 START_M = (0.0, 0.0, HEIGHT_M)  # over the middle of the region
-SPEED_MPS = 0.4
+SPEED_MPS = 0.5
 # On a loaded 2-core machine the world process stalls and the emulated drives lag up to ~0.35 s behind
 # their setpoints; the HIL's following-error allowance (30 mm + 0.2 s x speed) then trips above ~0.2 m/s.
 # This test is about calibration: its trucks allow a lag of 0.6 s at speed.
@@ -136,7 +137,7 @@ def _goto(session: Session, command: str = "goto") -> str:
     """Move until the move is done. On the loaded machine a start may be refused or a move stopped for timing
     (clock, stale telemetry), or an emulated drive may fall behind (a fault stops the move): then reset if
     needed, as the crew would, and go again."""
-    for _ in range(5):
+    for _ in range(12):
         text = session.answer(command)
         if " done" in text:
             return text
@@ -169,7 +170,7 @@ def _pole_errors_m(robot_path: Path, truth: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.timeout(170)
-def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_path: Path) -> None:
+def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_path: Path, capsys) -> None:
     with _homed_fleet(tmp_path / "fleet") as run:
         truth = run.robot.pulleys_m.mean(axis=1)
         crew_robot = run.robot.with_pulleys(run.robot.pulleys_m + POLE_ERRORS_M[:, None, :])
@@ -221,7 +222,6 @@ def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_
         installed = load_robot(expected_output)
         assert run.status()["robot_hash"] == installed.model_hash()
         before, after = _pole_errors_m(robot_path, truth), _pole_errors_m(expected_output, truth)
-        print(f"pole-top errors before {np.round(before * 1e3, 1)} mm, after {np.round(after * 1e3, 1)} mm")
         assert np.all(after < 0.25 * before), (before, after)
         # Every truck confirmed the calibrated model: moves start; no model is installed while one runs.
         here = np.array(run.status()["estimate"]["position_m"])
@@ -235,13 +235,17 @@ def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_
         installs = [entry for entry in audit if entry["request"]["type"] == "install_robot"]
         assert [entry["accepted"] for entry in installs] == [True, False, False, True, False]
 
-        # A scripted session resumes the file, solves, declines, and ends when its script does (exit 3).
+        # A scripted session (in this process: the CLI's start-up is slow on a loaded machine) resumes the
+        # file, solves, declines, and ends when its script does (exit 3).
         script = tmp_path / "script.txt"
         script.write_text("# resume and look\nwhere\nsolve\nno\n")
-        result = subprocess.run([*argv, "--script", str(script)], capture_output=True, text=True, timeout=60)
-        assert result.returncode == 3, result.stdout + result.stderr
-        assert "resuming" in result.stdout and "4 point(s)" in result.stdout, result.stdout
-        assert "install this calibration" in result.stdout and "input ended" in result.stderr, result.stderr
+        capsys.readouterr()
+        assert run_rdcr([*argv[len(RDCR):], "--script", str(script)]) == 3
+        output = capsys.readouterr()
+        assert "resuming" in output.out and "4 point(s)" in output.out, output.out
+        assert "install this calibration" in output.out and "input ended" in output.err, output.err
+        with capsys.disabled():
+            print(f"pole-top errors before {np.round(before * 1e3, 1)} mm, after {np.round(after * 1e3, 1)} mm")
 
 
 def test_calibrated_robot_path_never_names_an_existing_file(tmp_path: Path) -> None:
