@@ -48,12 +48,14 @@ class TetherConfig:
     default_speed_mps: float = 0.1
     max_unhomed_length_m: float = 0.5  # as the truck file's jog.max_distance_unhomed_m default
     moving_rate_mps: float = 0.005  # |rate| above: the tether is moving
-    start_grace_s: float = 0.5  # after a lower/raise is sent it counts as moving until telemetry shows it
+    arrival_m: float = 0.02  # a lower/raise is over within this of its target (or on a fault, a stop, a timeout)
+    overrun_s: float = 5.0  # ... or this long past twice its planned duration
     telemetry_max_age_s: float = 0.4
 
     def __post_init__(self) -> None:
         values = (self.carry_threshold_n, self.release_threshold_n, self.mass_resolution_kg, self.default_speed_mps,
-                  self.max_unhomed_length_m, self.moving_rate_mps, self.start_grace_s, self.telemetry_max_age_s)
+                  self.max_unhomed_length_m, self.moving_rate_mps, self.arrival_m, self.overrun_s,
+                  self.telemetry_max_age_s)
         if not all(math.isfinite(v) and v >= 0 for v in values) or self.release_threshold_n > self.carry_threshold_n:
             raise InputError(f"tether config: thresholds must be finite, >= 0 and release ({self.release_threshold_n}"
                              f" N) <= carry ({self.carry_threshold_n} N)")
@@ -64,6 +66,13 @@ class _Payload:
     carrying: bool = False
     payload_kg: float = 0.0
     source: str = "unknown"  # "tension", "last known (telemetry stale)", "unknown"
+
+
+def _measures_tension(telemetry: p.WinchTelemetry) -> bool:
+    """The drive's torque is the tether's tension only while the drive holds the load itself (enabled, no
+    fault): on its brake, faulted or homing it reads ~0 whatever hangs on the tether."""
+    enabled = telemetry.drive_state.replace("_", " ").upper() == "OPERATION ENABLED"
+    return enabled and not telemetry.fault and math.isfinite(telemetry.tension_n)
 
 
 class TetherControl:
@@ -85,7 +94,7 @@ class TetherControl:
         self._payload = _Payload()
         self._base: Robot | None = None
         self._effective: Robot | None = None
-        self._busy_until_s = -math.inf  # the grace after a lower/raise was sent
+        self._target: tuple[float, float] | None = None  # the running lower/raise: (target m, give up at s)
         self._action = ""
 
     def is_agent(self, truck: str) -> bool:
@@ -111,14 +120,22 @@ class TetherControl:
         return view.winch(winch) if age_s is not None and age_s <= self.config.telemetry_max_age_s else None
 
     def _busy(self, view: TruckView, winch: str) -> str:
-        """Why the tether counts as moving ("" when at rest). Last seen moving counts while its telemetry is stale."""
+        """Why the tether counts as moving ("" when at rest): it moves (last seen moving counts while its
+        telemetry is stale), or a lower/raise sent has neither arrived nor ended on a fault, stop or timeout."""
         last = view.winch(winch)
         if last is not None and abs(last.rate_mps) > self.config.moving_rate_mps:
             stale = "" if self._telemetry(view, winch) is not None else f" (telemetry {view.telemetry_age_s:.1f} s old)"
             return f"moving at {last.rate_mps:+.3f} m/s{stale}"
-        if self._clock() < self._busy_until_s:
-            return f"{self._action} in progress"
-        return ""
+        with self._lock:
+            if self._target is None:
+                return ""
+            target_m, give_up_s = self._target
+            faulted = (last is not None and last.fault) or any(record.winch == winch for record in view.faults)
+            arrived = last is not None and abs(last.length_m - target_m) <= self.config.arrival_m
+            if arrived or faulted or self._clock() > give_up_s:
+                self._target = None
+                return ""
+            return f"{self._action} to {target_m:.3f} m"
 
     # --- mass model ----------------------------------------------------------------------------
     def tick(self) -> None:
@@ -130,15 +147,16 @@ class TetherControl:
                 telemetry = self._telemetry(view, self._winch_name(view))
             except Refusal:
                 telemetry = None
-            if telemetry is not None and math.isfinite(telemetry.tension_n):
+            if telemetry is not None and _measures_tension(telemetry):
                 tension_n = telemetry.tension_n
                 threshold_n = self.config.release_threshold_n if payload.carrying else self.config.carry_threshold_n
                 carrying = tension_n > threshold_n
                 step = self.config.mass_resolution_kg or 1e-9
                 kg = round(tension_n / GRAVITY_MPS2 / step) * step if carrying else 0.0
                 payload = _Payload(carrying, kg, "tension")
-            elif payload.source == "tension":
-                payload = _Payload(payload.carrying, payload.payload_kg, "last known (telemetry stale)")
+            elif payload.source == "tension" or payload.source.startswith("last known"):
+                why = "telemetry stale" if telemetry is None else f"winch {telemetry.drive_state}, not holding the load"
+                payload = _Payload(payload.carrying, payload.payload_kg, f"last known ({why})")
         base = self._robot()
         with self._lock:
             changed = base is not self._base or payload.payload_kg != self._payload.payload_kg
@@ -181,7 +199,7 @@ class TetherControl:
             winch = self._winch_name(view)
             self._send(p.Hold(winch), f"tether stop {self.agent}/{winch}")
             with self._lock:
-                self._busy_until_s = -math.inf
+                self._target = None
             return p.OperatorReply(ok=True, message=f"tether {self.agent}/{winch}: hold sent (ramping to rest)",
                                    data={"winch": winch})
         what = f"tether {request.action} {self.agent}"
@@ -218,7 +236,7 @@ class TetherControl:
         self._send(p.JogBy(winch, distance_m, speed_mps), what)
         duration_s = request.length_m / speed_mps + 2.0 * speed_mps / limits.max_accel_mps2
         with self._lock:
-            self._busy_until_s = self._clock() + self.config.start_grace_s
+            self._target = (target_m, self._clock() + 2.0 * duration_s + self.config.overrun_s)
             self._action = "lowering" if distance_m > 0 else "raising"
         return p.OperatorReply(
             ok=True, message=f"{what}: {'lowering' if distance_m > 0 else 'raising'} {request.length_m:.3f} m at "
@@ -236,6 +254,8 @@ class TetherControl:
             if not self._busy(view, winch):
                 return ""
             self._send(p.Hold(winch), "tether hold")
+            with self._lock:
+                self._target = None
         except Refusal as error:
             return f"; {error}"
         return f"; tether {view.name}/{winch} hold sent"

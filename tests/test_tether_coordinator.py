@@ -16,9 +16,8 @@ from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, wait_for
 
 from coordinator.errors import InputError
 from coordinator.robot import GRAVITY_MPS2, load_robot
-from coordinator.service import Coordinator, ServiceConfig
+from coordinator.service import Coordinator
 from coordinator.site import load_site
-from coordinator.tether import TetherConfig
 from coordinator.zenoh_session import free_tcp_endpoint, open_session
 from firmware_host import protocol as p
 from firmware_host.clock import Clock
@@ -82,10 +81,8 @@ def rig(tmp_path: Path):
     keyring = generate_key_file(tmp_path / "keys.toml", "k1")
     endpoint = free_tcp_endpoint()
     session = open_session(listen=[endpoint])
-    # A long start grace: the "sent, not yet seen moving" state must outlast a stall of the loaded machine.
-    config = ServiceConfig(tether=TetherConfig(start_grace_s=30.0))
     coordinator = Coordinator(session, load_site(SITE_FILE), load_robot(ROBOT_FILE), keyring,
-                              state_dir=tmp_path / "state", config=config, tether_agent=AGENT)
+                              state_dir=tmp_path / "state", tether_agent=AGENT)
     coordinator.start()
     peer = TetherPeer(endpoint, keyring)
     try:
@@ -124,6 +121,12 @@ def test_payload_follows_the_tension_with_hysteresis(rig):
     assert _tether(coordinator)["payload_kg"] == 0.0
     peer.tension_n = 30.0 * GRAVITY_MPS2
     _payload_is(coordinator, 30.0, True)
+    # A faulted drive (torque off, the load on its brake) reads ~0 N: that is no touchdown.
+    peer.tension_n, peer.fault = 0.0, "heartbeat: winch tether: drive heartbeat lost"
+    wait_for(lambda: "not holding the load" in _tether(coordinator)["payload_source"], 5.0, "the fault seen")
+    assert _tether(coordinator)["payload_kg"] == 30.0 and _tether(coordinator)["carrying"]
+    peer.tension_n, peer.fault = 30.0 * GRAVITY_MPS2, ""
+    wait_for(lambda: _tether(coordinator)["payload_source"] == "tension", 5.0, "the fault cleared")
     peer.silent.set()  # stale telemetry: the last known payload stays
     wait_for(lambda: _tether(coordinator)["payload_source"].startswith("last known"), 5.0, "telemetry stale")
     assert _tether(coordinator)["payload_kg"] == 30.0
@@ -138,8 +141,8 @@ def test_lower_raise_and_stop_send_jog_by_and_hold(rig):
     assert reply.ok and reply.data["target_m"] == pytest.approx(2.0)
     wait_for(lambda: peer.sent(p.JogBy), 5.0, "JogBy at the peer")
     assert peer.sent(p.JogBy) == [p.JogBy("tether", 1.5, 0.2)]
-    # Sent and not yet seen moving: busy (the grace), so a move and another lower are refused.
-    assert any("tether ee/tether is lowering in progress" in text for text in coordinator.status()["not_ready"])
+    # Sent and not yet seen moving: busy until it arrives (or stops, faults or times out); moves are refused.
+    assert any("tether ee/tether is lowering to 2.000 m" in text for text in coordinator.status()["not_ready"])
     peer.rate_mps = 0.2
     wait_for(lambda: "moving at +0.200" in _tether(coordinator)["busy"], 5.0, "the tether seen moving")
     refused = coordinator.handle(_request(p.TetherRequest("raise", 0.5)))

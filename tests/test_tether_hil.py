@@ -20,6 +20,7 @@ import pytest
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
 from coordinator.robot import GRAVITY_MPS2, load_robot
+from coordinator.statics import cable_tensions
 from firmware_host import protocol as p
 from firmware_host.config import load_truck_config
 from firmware_host.winch import CableModel
@@ -37,6 +38,7 @@ DOCKED_M = 0.5
 LOWER_M = 0.7  # 1.2 m of tether: the daughter reaches the ground
 SPEED_MPS = 0.3
 ROBOT_MASS_KG = 50.0
+ROBOT = load_robot(ROBOT_FILE)
 CLOCK_BOUND_S = 5e-3  # moves are not the subject here: a loaded machine's clock sync must not hold the tests up
 
 
@@ -113,10 +115,20 @@ def _home_tether(client: CoordinatorClient) -> dict:
                        "the tether homed")
 
 
+def _model_follows(data: dict) -> bool:
+    """The estimate's model tensions are the statics of the platform's effective mass (robot file + payload)."""
+    estimate = data["estimate"]
+    robot = ROBOT.with_mass(data["tether"]["platform_mass_kg"])
+    expected_n = cable_tensions(robot, np.array(estimate["position_m"])).pair_tension_n[0]
+    return bool(np.allclose(estimate["model_tension_n"], expected_n, rtol=2e-3))
+
+
 def _wait_payload(client: CoordinatorClient, carrying: bool, what: str) -> dict:
+    """The status once the tether is at rest, carrying or not, and the estimator's model has followed."""
     def settled(data: dict) -> bool:
         tether = data["tether"]
-        return tether["carrying"] is carrying and not tether["busy"] and data["estimate"] is not None
+        return (tether["carrying"] is carrying and not tether["busy"] and data["estimate"] is not None
+                and _model_follows(data))
 
     return wait_status(client, settled, 30.0, what)
 
@@ -167,10 +179,9 @@ def test_lowering_until_the_daughter_rests_then_raising(fleet, capsys):
     assert "payload 0.0 kg (resting, tension): platform 50.0 kg" in shown and "at rest" in shown, shown
     plant = fleet.world_request({"query": "plant"})["plant"]
     assert plant["tethers"][0]["hanging"] is False
-    # The estimator's model tensions carried the payload while it hung: pair tension scales with the weight.
-    ratio = (ROBOT_MASS_KG + tether["payload_kg"]) / ROBOT_MASS_KG
-    np.testing.assert_allclose(np.array(hanging["estimate"]["model_tension_n"]),
-                               ratio * np.array(resting["estimate"]["model_tension_n"]), rtol=0.02)
+    # The estimator's model carried the payload while it hung (_wait_payload waited for it to follow); the
+    # plant's pairs really carried it: pair tension scales with the weight.
+    ratio = (ROBOT_MASS_KG + DEFAULT_DAUGHTER_MASS_KG) / ROBOT_MASS_KG
     measured = np.sum(hanging["estimate"]["measured_tension_n"]) / np.sum(resting["estimate"]["measured_tension_n"])
     assert measured == pytest.approx(ratio, rel=0.05)
 
