@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import json
 import time
+import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
@@ -39,12 +41,29 @@ LOWER_M = 0.7  # 1.2 m of tether: the daughter reaches the ground
 SPEED_MPS = 0.3
 ROBOT_MASS_KG = 50.0
 ROBOT = load_robot(ROBOT_FILE)
+HEARTBEAT_ALLOWANCE_S = 1.5
 CLOCK_BOUND_S = 5e-3  # moves are not the subject here: a loaded machine's clock sync must not hold the tests up
+
+
+def _tolerant_copies(folder: Path) -> list[Path]:
+    """The truck files with the drive heartbeats given 1.5 s both ways: one world process serves five drives
+    and the plant on a loaded 2-core machine, where 0.5 s stalls happen (the guards have their own tests)."""
+    paths = []
+    for path in [*TRUCK_FILES, TETHER_FILE]:
+        data = tomllib.loads(path.read_text())
+        data["drive_heartbeat_consumer_s"] = HEARTBEAT_ALLOWANCE_S
+        for winch in data["winches"].values():
+            winch["eds"] = str((path.parent / winch["eds"]).resolve())
+            winch["heartbeat_timeout_s"] = HEARTBEAT_ALLOWANCE_S
+        paths.append(folder / path.name)
+        paths[-1].write_text(tomli_w.dumps(data))
+    return paths
 
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
-    fleet = HilFleet(ROBOT_FILE, [*TRUCK_FILES, TETHER_FILE], SITE_FILE, tmp_path_factory.mktemp("tether"), START_M,
+    workdir = tmp_path_factory.mktemp("tether")
+    fleet = HilFleet(ROBOT_FILE, _tolerant_copies(workdir), SITE_FILE, workdir, START_M,
                      max_clock_uncertainty_ms=CLOCK_BOUND_S * 1e3, tether_agent="ee")
     client = None
     try:
