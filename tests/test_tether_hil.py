@@ -46,8 +46,9 @@ CLOCK_BOUND_S = 5e-3  # moves are not the subject here: a loaded machine's clock
 
 
 def _tolerant_copies(folder: Path) -> list[Path]:
-    """The truck files with the drive heartbeats given 1.5 s both ways: one world process serves five drives
-    and the plant on a loaded 2-core machine, where 0.5 s stalls happen (the guards have their own tests)."""
+    """The truck files with the drive heartbeats given 1.5 s both ways, as much TPDO silence and a wider
+    following-error allowance: one world process serves five drives and the plant on a loaded 2-core
+    machine, where 0.5 s stalls happen (the guards have their own tests)."""
     paths = []
     for path in [*TRUCK_FILES, TETHER_FILE]:
         data = tomllib.loads(path.read_text())
@@ -55,6 +56,8 @@ def _tolerant_copies(folder: Path) -> list[Path]:
         for winch in data["winches"].values():
             winch["eds"] = str((path.parent / winch["eds"]).resolve())
             winch["heartbeat_timeout_s"] = HEARTBEAT_ALLOWANCE_S
+            winch["missing_tpdo_cycles"] = 150  # 1.5 s at the fleet's 100 Hz
+            winch["following_error"] = {"base_m": 0.1, "per_speed_s": 0.5}  # a stalled world at 0.3 m/s
         paths.append(folder / path.name)
         paths[-1].write_text(tomli_w.dumps(data))
     return paths
