@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -94,8 +94,9 @@ class Session:
 
 
 @contextlib.contextmanager
-def _homed_fleet(workdir: Path) -> Iterator[FleetRun]:
+def _homed_fleet(workdir: Path, on_started: Callable[[HilFleet], None]) -> Iterator[FleetRun]:
     """The paper example's HIL fleet, every pair homed at START_M; every process ends on the way out.
+    ``on_started(fleet)`` runs once every process is up, before the homing.
 
     A loaded 2-core machine can make an emulated drive miss its master's heartbeat while the fleet comes
     up (a fault of the HIL, not of what is tested here): then reset and home again, as the crew would.
@@ -113,6 +114,7 @@ def _homed_fleet(workdir: Path) -> Iterator[FleetRun]:
     client = None
     try:
         fleet.start()
+        on_started(fleet)
         client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="guided-test")
         robot = load_robot(ROBOT_FILE)
         wait_status(client, lambda data: all_present(data, 5e-3), 60.0, "every truck present")
@@ -133,15 +135,29 @@ def _homed_fleet(workdir: Path) -> Iterator[FleetRun]:
         fleet.stop()
 
 
+def _ready(run: FleetRun, timeout_s: float = 90.0) -> dict:
+    """Wait until the fleet is ready to move; reset (as the crew would) when a stall of the loaded machine's
+    world process made the drives miss their heartbeats."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left_s = max(1.0, deadline - time.monotonic())
+        data = wait_status(run.client, lambda data: data["ready"] or data["faults"], left_s, "the fleet ready to move")
+        if data["ready"]:
+            return data
+        assert time.monotonic() < deadline, f"the fleet never became ready: {data['not_ready']}"
+        assert run.client.request(p.ResetRequest()).ok
+        time.sleep(0.5)
+
+
 def _goto(session: Session, command: str = "goto") -> str:
     """Move until the move is done. On the loaded machine a start may be refused or a move stopped for timing
-    (clock, stale telemetry), or an emulated drive may fall behind (a fault stops the move): then reset if
-    needed, as the crew would, and go again."""
+    (clock, stale telemetry), or an emulated drive may fall behind or miss a heartbeat (a fault stops the
+    move, and its winch reads no tension until re-enabled): then reset, as the crew would, and go again."""
     for _ in range(12):
         text = session.answer(command)
         if " done" in text:
             return text
-        if "fault" in text:
+        if "fault" in text or "measured tension" in text:
             assert "Reset sent" in session.answer("reset")
         else:
             assert ("refused" in text or " stopped: " in text) and any(word in text for word in TIMING), text
@@ -171,27 +187,36 @@ def _pole_errors_m(robot_path: Path, truth: np.ndarray) -> np.ndarray:
 
 @pytest.mark.timeout(170)
 def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_path: Path, capsys) -> None:
-    with _homed_fleet(tmp_path / "fleet") as run:
-        truth = run.robot.pulleys_m.mean(axis=1)
-        crew_robot = run.robot.with_pulleys(run.robot.pulleys_m + POLE_ERRORS_M[:, None, :])
-        robot_path = save_robot(crew_robot, tmp_path / "robot.toml")
-        # The crew's (wrong) model runs on the coordinator, as it would before calibration.
-        reply = run.client.request(p.InstallRobotRequest(robot_path.read_text()))
-        assert reply.ok, reply.message
-        ready = run.wait_ready()
-        assert ready["robot_hash"] == crew_robot.model_hash()
-        # A file of another pair layout or broken TOML is invalid input, and changes nothing.
-        for text in ("pair = [", (EXAMPLES / "square-4pair.toml").read_text()):
-            refused = run.client.request(p.InstallRobotRequest(text))
-            assert not refused.ok and refused.code == "invalid_input", refused.message
-        measurements_path = tmp_path / "measurements.toml"
-        expected_output = calibrated_robot_path(robot_path)
-        argv = [*RDCR, "calibrate", "guided", str(robot_path), str(measurements_path), "--connect", run.fleet.endpoint,
-                "--site-name", run.fleet.site_name, "--timeout", "20", "--control-point-height-m", str(HEIGHT_M)]
-        session = Session([*argv, "--region", REGION, "--spacing-m", "1", "--speed", str(SPEED_MPS)],
-                          tmp_path / "guided.stderr")
-        try:
-            text = session.read()
+    true_robot = load_robot(ROBOT_FILE)
+    truth = true_robot.pulleys_m.mean(axis=1)
+    crew_robot = true_robot.with_pulleys(true_robot.pulleys_m + POLE_ERRORS_M[:, None, :])
+    robot_path = save_robot(crew_robot, tmp_path / "robot.toml")
+    measurements_path = tmp_path / "measurements.toml"
+    expected_output = calibrated_robot_path(robot_path)
+    argv: list[str] = []
+    sessions: list[Session] = []
+
+    def start_session(fleet: HilFleet) -> None:  # the CLI's start-up (15-40 s under load) overlaps the homing
+        argv.extend([*RDCR, "calibrate", "guided", str(robot_path), str(measurements_path), "--connect",
+                     fleet.endpoint, "--site-name", fleet.site_name, "--timeout", "30",
+                     "--control-point-height-m", str(HEIGHT_M)])
+        sessions.append(Session([*argv, "--region", REGION, "--spacing-m", "1", "--speed", str(SPEED_MPS)],
+                                tmp_path / "guided.stderr"))
+
+    try:
+        with _homed_fleet(tmp_path / "fleet", start_session) as run:
+            session = sessions[0]
+            # The crew's (wrong) model runs on the coordinator, as it would before calibration.
+            reply = run.client.request(p.InstallRobotRequest(robot_path.read_text()))
+            assert reply.ok, reply.message
+            ready = _ready(run)
+            assert ready["robot_hash"] == crew_robot.model_hash()
+            # A file of another pair layout or broken TOML is invalid input, and changes nothing.
+            for text in ("pair = [", (EXAMPLES / "square-4pair.toml").read_text()):
+                refused = run.client.request(p.InstallRobotRequest(text))
+                assert not refused.ok and refused.code == "invalid_input", refused.message
+
+            text = session.read(timeout_s=90.0)
             assert "next point g1: put a mark near" in text, text
             # Lengths are refused while a winch jogs (the operator jogs, then records too early).
             assert "jog t1/w1" in session.answer("jog t1/w1 -0.02 1.0")
@@ -216,36 +241,39 @@ def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_
             assert "residuals: RMS" in text, text
             text = session.answer("yes", until=None)
             assert session.process.wait(timeout=30) == 0, session.transcript + session.log_path.read_text()
-        finally:
-            session.close()
-        assert f"wrote {expected_output}" in text and "every truck runs model" in text, text
-        installed = load_robot(expected_output)
-        assert run.status()["robot_hash"] == installed.model_hash()
-        before, after = _pole_errors_m(robot_path, truth), _pole_errors_m(expected_output, truth)
-        assert np.all(after < 0.25 * before), (before, after)
-        # Every truck confirmed the calibrated model: moves start; no model is installed while one runs.
-        here = np.array(run.status()["estimate"]["position_m"])
-        move = start_move(run.client, p.MoveRequest(tuple(np.add(here, (0.2, 0.0, 0.0)).tolist()), speed_mps=SPEED_MPS))
-        assert move.ok, move.message
-        refused = run.client.request(p.InstallRobotRequest(robot_path.read_text()))
-        assert not refused.ok and f"install refused: move {move.move_id} is" in refused.message, refused.message
-        assert wait_move_end(run.client, move.move_id, 30.0)["state"] == "done"
-        assert run.status()["robot_hash"] == installed.model_hash()
-        audit = [json.loads(line) for line in (run.fleet.workdir / "audit.jsonl").read_text().splitlines()]
-        installs = [entry for entry in audit if entry["request"]["type"] == "install_robot"]
-        assert [entry["accepted"] for entry in installs] == [True, False, False, True, False]
+            assert f"wrote {expected_output}" in text and "every truck runs model" in text, text
+            installed = load_robot(expected_output)
+            assert run.status()["robot_hash"] == installed.model_hash()
+            before, after = _pole_errors_m(robot_path, truth), _pole_errors_m(expected_output, truth)
+            assert np.all(after < 0.25 * before), (before, after)
 
-        # A scripted session (in this process: the CLI's start-up is slow on a loaded machine) resumes the
-        # file, solves, declines, and ends when its script does (exit 3).
-        script = tmp_path / "script.txt"
-        script.write_text("# resume and look\nwhere\nsolve\nno\n")
-        capsys.readouterr()
-        assert run_rdcr([*argv[len(RDCR):], "--script", str(script)]) == 3
-        output = capsys.readouterr()
-        assert "resuming" in output.out and "4 point(s)" in output.out, output.out
-        assert "install this calibration" in output.out and "input ended" in output.err, output.err
-        with capsys.disabled():
-            print(f"pole-top errors before {np.round(before * 1e3, 1)} mm, after {np.round(after * 1e3, 1)} mm")
+            # Every truck confirmed the calibrated model: moves start; no model is installed while one runs.
+            here = np.array(_ready(run)["estimate"]["position_m"])
+            target = tuple(np.add(here, (0.2, 0.0, 0.0)).tolist())
+            move = start_move(run.client, p.MoveRequest(target, speed_mps=SPEED_MPS))
+            assert move.ok, move.message
+            refused = run.client.request(p.InstallRobotRequest(robot_path.read_text()))
+            assert not refused.ok and f"install refused: move {move.move_id} is" in refused.message, refused.message
+            assert wait_move_end(run.client, move.move_id, 30.0)["state"] == "done"
+            assert run.status()["robot_hash"] == installed.model_hash()
+            audit = [json.loads(line) for line in (run.fleet.workdir / "audit.jsonl").read_text().splitlines()]
+            installs = [entry for entry in audit if entry["request"]["type"] == "install_robot"]
+            assert [entry["accepted"] for entry in installs] == [True, False, False, True, False]
+
+            # A scripted session (in this process: the CLI's start-up is slow on a loaded machine) resumes
+            # the file, solves, declines, and ends when its script does (exit 3).
+            script = tmp_path / "script.txt"
+            script.write_text("# resume and look\nwhere\nsolve\nno\n")
+            capsys.readouterr()
+            assert run_rdcr([*argv[len(RDCR):], "--script", str(script)]) == 3
+            output = capsys.readouterr()
+            assert "resuming" in output.out and "4 point(s)" in output.out, output.out
+            assert "install this calibration" in output.out and "input ended" in output.err, output.err
+    finally:
+        for session in sessions:
+            session.close()
+    with capsys.disabled():
+        print(f"pole-top errors before {np.round(before * 1e3, 1)} mm, after {np.round(after * 1e3, 1)} mm")
 
 
 def test_calibrated_robot_path_never_names_an_existing_file(tmp_path: Path) -> None:
