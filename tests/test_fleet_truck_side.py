@@ -31,12 +31,12 @@ SITE = "test-site"
 START = np.array([0.0, 0.0, 1.0])
 
 
-def _wait_for(condition, timeout_s: float, what: str) -> None:
+def _wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.01) -> None:
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.01)
+        time.sleep(poll_s)
 
 
 @dataclasses.dataclass
@@ -99,9 +99,15 @@ def truck_side(paper_robot, tmp_path):
             links[config.truck_id].start()
         outbox = p.Outbox("coordinator", keyring=keyring, clock=clock.now)
         side = TruckSide(paper_robot, world, agents, links, coordinator, outbox, clock, faults)
-        for truck in links:
-            side.send(truck, p.SetModel(paper_robot.model_hash()))
-        _wait_for(lambda: all(link.robot_hash for link in links.values()), 10.0, "SetModel on every truck")
+        def model_told() -> bool:
+            # As the coordinator does: repeat until each truck runs the model (a put made before the
+            # truck's subscription has reached the hub is not delivered).
+            for truck, link in links.items():
+                if not link.robot_hash:
+                    side.send(truck, p.SetModel(paper_robot.model_hash()))
+            return all(link.robot_hash for link in links.values())
+
+        _wait_for(model_told, 20.0, "SetModel on every truck", poll_s=0.2)
         yield side
     finally:
         for link in links.values():
