@@ -57,7 +57,8 @@ def _tolerant_copies(folder: Path) -> list[Path]:
             winch["eds"] = str((path.parent / winch["eds"]).resolve())
             winch["heartbeat_timeout_s"] = HEARTBEAT_ALLOWANCE_S
             winch["missing_tpdo_cycles"] = 150  # 1.5 s at the fleet's 100 Hz
-            winch["following_error"] = {"base_m": 0.1, "per_speed_s": 0.5}  # a stalled world at 0.3 m/s
+            winch["following_error"] = {"base_m": 0.1, "per_speed_s": 0.5,  # a stalled world at 0.3 m/s
+                                        "drive_window_m": 0.3, "drive_timeout_s": 0.5}
         paths.append(folder / path.name)
         paths[-1].write_text(tomli_w.dumps(data))
     return paths
