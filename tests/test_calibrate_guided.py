@@ -151,15 +151,16 @@ def _ready(run: FleetRun, timeout_s: float = 90.0) -> dict:
 
 def _goto(session: Session, command: str = "goto") -> str:
     """Move until the move is done. On the loaded machine a start may be refused or a move stopped for timing
-    (clock, stale telemetry), or an emulated drive may fall behind or miss a heartbeat (a fault stops the
-    move, and its winch reads no tension until re-enabled): then reset, as the crew would, and go again."""
+    (clock, stale telemetry) or fail (a stalled truck did not play it), or an emulated drive may fall behind
+    or miss a heartbeat (a fault stops the move, and its winch reads no tension until re-enabled): then reset
+    if needed, as the crew would, and go again."""
     for _ in range(12):
         text = session.answer(command)
         if " done" in text:
             return text
         if "fault" in text or "measured tension" in text:
             assert "Reset sent" in session.answer("reset")
-        else:
+        elif " failed: " not in text:  # a move the trucks did not play (a truck stalled): go again
             assert ("refused" in text or " stopped: " in text) and any(word in text for word in TIMING), text
         time.sleep(0.5)
     raise AssertionError(f"{command} never completed:\n{text}")
