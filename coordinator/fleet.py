@@ -30,6 +30,7 @@ import zenoh
 from coordinator.clocksync import ClockEstimate, ClockPoller
 from firmware_host import protocol as p
 from firmware_host.keys import Keyring
+from firmware_host.zenoh_session import undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -160,11 +161,7 @@ class FleetLink:
         with self._lock:
             self._closed = True
         self.clocks.close()
-        for entity in reversed(self._declared + list(self._publishers.values())):
-            try:
-                entity.undeclare()
-            except zenoh.ZError as error:
-                log.debug("undeclare: %s", error)
+        undeclare_all([*self._declared, *self._publishers.values()])
         self._declared.clear()
         self._publishers.clear()
 

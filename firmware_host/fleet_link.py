@@ -32,7 +32,7 @@ from firmware_host.gnss import GnssError, measure_position
 from firmware_host.keys import Keyring, load_keyring
 from firmware_host.playback import PlaybackError, TrajectoryPlayback
 from firmware_host.trajectory import TrajectoryError
-from firmware_host.zenoh_session import open_session
+from firmware_host.zenoh_session import open_session, undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -105,11 +105,7 @@ class TruckFleetLink:
         for thread in (self._thread, self._gnss_thread):
             if thread.is_alive():
                 thread.join(timeout=2.0)
-        for entity in reversed(self._declared + list(self._publishers.values())):
-            try:
-                entity.undeclare()
-            except zenoh.ZError as error:
-                log.debug("undeclare: %s", error)
+        undeclare_all([*self._declared, *self._publishers.values()])
         self._declared.clear()
         self._publishers.clear()
         self._jobs.shutdown(wait=False, cancel_futures=True)

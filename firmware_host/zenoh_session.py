@@ -15,11 +15,15 @@ from __future__ import annotations
 
 import ipaddress
 import json
+import logging
 import re
 import socket
 from collections.abc import Sequence
+from typing import Any
 
 import zenoh
+
+log = logging.getLogger(__name__)
 
 DEFAULT_LEASE_S = 1.0
 DEFAULT_CONNECT_TIMEOUT_S = 5.0
@@ -114,3 +118,16 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.bind((host, 0))
         return f"tcp/{host}:{probe.getsockname()[1]}"
+
+
+def undeclare_all(entities: list[Any]) -> None:
+    """Undeclare Zenoh entities (publishers, subscribers, queryables, tokens) newest first, then forget them.
+
+    An entity whose session already closed is skipped: closing must never fail half way.
+    """
+    for entity in reversed(entities):
+        try:
+            entity.undeclare()
+        except zenoh.ZError as error:
+            log.debug("undeclare: %s", error)
+    entities.clear()

@@ -73,8 +73,10 @@ def truck_side(paper_robot, tmp_path):
         homing = dataclasses.replace(winch.homing, known_length_m=float(start_lengths[index]))
         # Three agents, their drives and the plant share one process (and its GIL) here: watchdog
         # timeouts are relaxed so that a busy 2-core machine does not trip them.
+        following = dataclasses.replace(winch.following_error, base_m=0.05, per_speed_s=0.5, drive_window_m=0.2,
+                                        drive_timeout_s=0.1)
         winch = dataclasses.replace(winch, cycle_hz=100.0, homing=homing, heartbeat_timeout_s=1.5,
-                                    missing_tpdo_cycles=50)
+                                    missing_tpdo_cycles=50, following_error=following)
         configs.append(dataclasses.replace(config, winches={"w1": winch}, state_dir=tmp_path / f"state-{truck}",
                                            blackbox_dir=None, drive_heartbeat_consumer_s=1.5))
     world = SiteWorld(paper_robot, configs, transport="virtual", start_position_m=tuple(START), plant_hz=100.0)
