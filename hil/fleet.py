@@ -308,6 +308,7 @@ MOVE_END_STATES = ("stopped", "done", "failed")
 # Guards that a stall of a loaded machine (the world process or an agent starved for a few tenths of a
 # second) trips: right to trip, but not what a test or benchmark of something else is about.
 STALL_FAULTS = ("heartbeat", "following_error", "clock uncertainty", "telemetry", "missing_tpdo", "reset_failed")
+_HOMING_ATTEMPTS = 3
 
 
 def status(client: CoordinatorClient) -> dict[str, Any]:
@@ -360,8 +361,22 @@ def bring_up(client: CoordinatorClient, robot: Robot, position_m: tuple[float, f
     until homed; the status then."""
     wait_status(client, lambda data: all_present(data, max_uncertainty_s), timeout_s,
                 "every truck present with its clock synchronised", show)
-    home_all(client, robot, position_m)
-    return wait_status(client, all_homed, timeout_s, "homing of every winch", show)
+    attempt = 1
+    while True:
+        if _stall_faults(status(client)):  # a homing would be refused while a guard's fault is latched
+            client.request(p.ResetRequest())
+            wait_status(client, lambda data: not _stall_faults(data), timeout_s, "the reset of a stall's fault", show)
+        home_all(client, robot, position_m)
+        try:
+            return wait_status(client, all_homed, timeout_s / _HOMING_ATTEMPTS, "homing of every winch", show)
+        except TimeoutError:
+            if attempt == _HOMING_ATTEMPTS or not _stall_faults(status(client)):
+                raise
+        attempt += 1
+
+
+def _stall_faults(data: dict[str, Any]) -> list[str]:
+    return [fault for fault in data["faults"] if any(kind in fault for kind in STALL_FAULTS)]
 
 
 def wait_ready(client: CoordinatorClient, timeout_s: float = 90.0, max_resets: int = 3) -> tuple[dict[str, Any], int]:
@@ -373,8 +388,7 @@ def wait_ready(client: CoordinatorClient, timeout_s: float = 90.0, max_resets: i
         data = status(client)
         if data["ready"]:
             return data, resets
-        stalled = [fault for fault in data["faults"] if any(kind in fault for kind in STALL_FAULTS)]
-        if stalled and resets < max_resets and client.request(p.ResetRequest()).ok:
+        if _stall_faults(data) and resets < max_resets and client.request(p.ResetRequest()).ok:
             resets += 1
         if time.monotonic() > deadline:
             raise TimeoutError(f"the fleet not ready within {timeout_s:.0f} s: {'; '.join(data['not_ready'])}")
