@@ -657,6 +657,8 @@ class Coordinator:
             })
         move = self.runner.current()
         state = self.estimator.latest()
+        # Faults first: whatever fault the reply lists, the readiness computed after it has seen too.
+        faults = self._faults({view.name: view for view in self.fleet.views()})
         not_ready = self._move_problems()
         return {
             "site": self.site.name,
@@ -670,7 +672,7 @@ class Coordinator:
             "tether": self.tether.status(),
             "estimate": None if state is None else {**state.as_dict(), "age_s": now - state.time_s},
             "estimate_error": self.estimator.error,
-            "faults": self._faults({view.name: view for view in self.fleet.views()}),
+            "faults": faults,
             "ready": not not_ready,
             "not_ready": not_ready,
         }

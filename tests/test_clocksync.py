@@ -190,8 +190,9 @@ def test_missing_truck_refuses_a_move_and_bad_queries_get_errors(link):
         poller = ClockPoller(coordinator, SITE, ["t1", "t9"], Outbox("coordinator"), period_s=0.02, timeout_s=0.2)
         with poller:
             wait_for(lambda: len(poller.estimators["t1"]) >= 5 and poller.failures["t9"] >= 2, 20.0, "polls")
+            # A bound this loaded machine always meets for t1: only the missing t9 may be named.
             with pytest.raises(Refusal, match="t9: no clock estimate yet") as refusal:
-                poller.require_synchronised(["t1", "t9"])
+                poller.require_synchronised(["t1", "t9"], max_uncertainty_s=0.05)
             assert "t1" not in str(refusal.value)
             with pytest.raises(Refusal, match="clock uncertainty"):
                 poller.require_synchronised(["t1"], max_uncertainty_s=1e-9)

@@ -64,10 +64,13 @@ def shared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FleetRun]:
 
 
 @pytest.fixture
-def run(shared: FleetRun) -> FleetRun:
-    """The shared fleet, ready to move at the start of each test (a test leaves it reset and ready)."""
+def run(shared: FleetRun) -> Iterator[FleetRun]:
+    """The shared fleet, ready to move at the start of each test. After each test, pass or fail, a stop
+    and a reset clear what it left (a failed test must not leave its fault for the next one)."""
     shared.wait_ready()
-    return shared
+    yield shared
+    shared.client.request(p.StopRequest("test teardown"))
+    shared.client.request(p.ResetRequest())
 
 
 class TestSharedFleet:
