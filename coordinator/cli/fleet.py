@@ -405,7 +405,9 @@ def format_status(status: dict[str, Any]) -> str:
         if not truck["winches"]:
             lines.append(base + (truck["absent_reason"] or "no telemetry"))
         for winch in truck["winches"]:
-            lines.append(base + f"{winch['winch']:<6}{winch['length_m']:>10.3f}{winch['rate_mps']:>10.3f}"
+            # An unhomed winch's length has no reference yet: not shown as if it were one.
+            length = f"{winch['length_m']:>10.3f}" if winch["homed"] else f"{'-':>10}"
+            lines.append(base + f"{winch['winch']:<6}{length}{winch['rate_mps']:>10.3f}"
                                 f"{winch['tension_n']:>11.1f}  {winch['drive_state'][:19]:<20}"
                                 f"{'yes' if winch['homed'] else 'NO':<6}{_number(winch['authority_left_s'], '.2f'):>7}"
                                 f"  {winch['fault']}")
