@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, wait_for
 
+from coordinator.cli.fleet import format_status
 from coordinator.errors import InputError
 from coordinator.robot import GRAVITY_MPS2, load_robot
 from coordinator.service import Coordinator
@@ -107,6 +108,9 @@ def _payload_is(coordinator: Coordinator, kg: float, carrying: bool) -> None:
 def test_payload_follows_the_tension_with_hysteresis(rig):
     coordinator, peer = rig
     _payload_is(coordinator, 15.0, True)  # 147 N / g = 14.99 kg, in 0.5 kg steps
+    table = format_status(coordinator.status())  # what `rdcr status` prints
+    assert f"tether {AGENT}/" in table and "carrying 15.0 kg" in table
+    assert f"platform mass {ROBOT_MASS_KG + 15.0:.1f} kg" in table
     assert coordinator.tether.planning_robot().platform.mass_kg == ROBOT_MASS_KG + 15.0
     assert coordinator.estimator.robot.platform.mass_kg == ROBOT_MASS_KG + 15.0
     assert coordinator.estimator.robot_hash == coordinator.robot_hash  # the published model stays the file's

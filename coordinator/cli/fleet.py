@@ -420,6 +420,16 @@ def format_status(status: dict[str, Any]) -> str:
                      f"residual {estimate['residual_m'] * 1e3:.1f} mm")
     else:
         lines.append(f"end-effector unknown: {status.get('estimate_error', '')}")
+    tether = status.get("tether")
+    if tether and tether.get("agent"):
+        if not tether["present"]:
+            lines.append(f"tether {tether['agent']}: not present")
+        else:
+            length = "-" if tether["length_m"] is None or not tether["homed"] else f"{tether['length_m']:.3f} m"
+            payload = f"carrying {tether['payload_kg']:.1f} kg" if tether["carrying"] else "no payload"
+            lines.append(f"tether {tether['agent']}/{tether['winch']}: {length}, {payload}, platform mass "
+                         f"{tether['platform_mass_kg']:.1f} kg{'  busy: ' + tether['busy'] if tether['busy'] else ''}"
+                         f"{'  FAULT ' + tether['fault'] if tether['fault'] else ''}")
     move = status.get("move")
     if move:
         lines.append(f"move {move['move_id']} {move['state']} {move['progress'] * 100:.0f} % of "
