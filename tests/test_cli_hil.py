@@ -1,0 +1,127 @@
+"""The operator's command lines end to end against the HIL fleet: each `rdcr` call is its own process,
+as on the crew's laptop, talking to the coordinator process that drives the truck agent processes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fleet_helpers import CLOCK_BOUND_MS, ROBOT_FILE, SITE_FILE, START_M, TRUCK_FILES
+
+from coordinator.cli.fleet import CoordinatorClient
+from coordinator.kinematics import inverse_kinematics
+from coordinator.robot import load_robot
+from hil.fleet import HilFleet, all_present, status, wait_ready, wait_status
+
+RDCR = str(Path(sys.executable).parent / "rdcr")
+
+
+class Cli:
+    """Runs `rdcr ... --json` against one fleet's coordinator."""
+
+    def __init__(self, fleet: HilFleet) -> None:
+        self.connection = ["--connect", fleet.endpoint, "--site-name", fleet.site_name]
+
+    def __call__(self, *argv: str, timeout_s: float = 120.0) -> tuple[int, dict[str, Any]]:
+        done = subprocess.run([RDCR, *argv, *self.connection, "--json"], capture_output=True, text=True,
+                              timeout=timeout_s)
+        lines = done.stdout.strip().splitlines()
+        assert "Traceback" not in done.stderr, done.stderr
+        return done.returncode, json.loads(lines[-1]) if lines else {}
+
+    def until_accepted(self, *argv: str, attempts: int = 3) -> dict[str, Any]:
+        """A move-like command, tried again when the loaded machine refused it for timing."""
+        for _ in range(attempts):
+            code, payload = self(*argv)
+            if code == 0:
+                return payload
+            assert code == 3, payload
+        raise AssertionError(f"rdcr {' '.join(argv)} refused {attempts} times: {payload}")
+
+
+def _t1_winch(data: dict[str, Any]) -> dict[str, Any]:
+    return next(w for t in data["trucks"] if t["name"] == "t1" for w in t["winches"])
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory: pytest.TempPathFactory):
+    fleet = HilFleet(ROBOT_FILE, TRUCK_FILES, SITE_FILE, tmp_path_factory.mktemp("cli") / "hil", START_M,
+                     max_clock_uncertainty_ms=CLOCK_BOUND_MS)
+    client = None
+    try:
+        fleet.start()
+        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="cli-hil-test")
+        wait_status(client, lambda d: all_present(d, CLOCK_BOUND_MS * 1e-3), 60.0, "every truck present")
+        yield fleet, client
+    finally:
+        if client is not None:
+            client.close()
+        fleet.stop()
+
+
+@pytest.mark.timeout(400)
+def test_the_site_workflow_from_the_command_line(fleet):
+    fleet, client = fleet
+    rdcr = Cli(fleet)
+    robot = load_robot(ROBOT_FILE)
+
+    # Bad arguments never reach the coordinator, and say what is wrong.
+    assert rdcr("move", "1", "2")[0] == 2
+    code, payload = rdcr("move", "nan", "0", "1")
+    assert code == 2 and "finite" in payload["error"]["message"]
+
+    # Home every winch at the known length of the start pose.
+    for pair, length_m in zip(robot.pairs, inverse_kinematics(robot, np.array(START_M))[0], strict=True):
+        code, payload = rdcr("home", pair.key, f"{length_m:.6f}")
+        assert code == 0, payload
+    wait_status(client, lambda d: all(w["homed"] for t in d["trucks"] for w in t["winches"]), 60.0, "homed")
+    wait_ready(client)
+    code, snapshot = rdcr("status", "--once")
+    assert code == 0 and all(w["homed"] for t in snapshot["trucks"] for w in t["winches"])
+
+    # A move, waited for; then one outside the workspace, refused with where and why.
+    target = (1.0, 0.5, 2.5)
+    result = rdcr.until_accepted("move", *map(str, target), "--speed", "0.4", "--wait")
+    assert result["move"]["state"] == "done", result
+    assert np.linalg.norm(np.array(fleet.plant_position_m()) - target) < 0.02
+    code, payload = rdcr("move", "0", "0", "12")
+    assert code == 3 and "refused" in payload["error"]["code"]
+
+    # A move stopped from another command line stops on its path, short of its target.
+    wait_ready(client)
+    started = rdcr.until_accepted("move", "-1", "-1", "2.5", "--speed", "0.3")
+    time.sleep(1.5)
+    assert rdcr("stop", "--reason", "operator test")[0] == 0
+    wait_status(client, lambda d: d["move"] and d["move"]["state"] in ("stopped", "done"), 30.0, "the stop")
+    assert status(client)["move"]["move_id"] == started["move_id"]
+    assert status(client)["move"]["state"] == "stopped"
+
+    # E-stop latches: a move is refused until reset.
+    wait_status(client, lambda d: d["move"]["state"] == "stopped" and not d["jogs"], 30.0, "at rest")
+    assert rdcr("estop", "--reason", "operator test")[0] == 0
+    code, payload = rdcr("move", *map(str, target))
+    assert code == 3 and "e-stop" in payload["error"]["message"]
+    assert rdcr("reset")[0] == 0
+    wait_ready(client)
+
+    # A short scan over an area, waited for.
+    result = rdcr.until_accepted("scan", "0,0", "1.5,0", "1.5,1.5", "0,1.5", "--height", "2.5", "--spacing", "1",
+                                 "--speed", "0.4", "--wait")
+    assert result["move"]["state"] == "done", result
+
+    # A timed jog of one winch ends by itself (its dead-man lease), and the winch rests.
+    wait_ready(client)
+    before = _t1_winch(status(client))["length_m"]
+    code, payload = rdcr("jog", "t1/w1", "0.05", "--for", "0.6")
+    assert code == 0, payload
+    data = wait_status(client, lambda d: not d["jogs"] and abs(_t1_winch(d)["rate_mps"]) < 0.005, 10.0,
+                       "the jog to end with the winch at rest")
+    assert 0.0 < _t1_winch(data)["length_m"] - before < 0.1
+    code, payload = rdcr("jog", "t9/w1", "0.05", "--for", "0.5")
+    assert code in (2, 3) and "t9" in payload["error"]["message"]
