@@ -56,6 +56,7 @@ from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
 from firmware_host.keys import KeyFileError, Keyring, load_keyring
 from firmware_host.sdnotify import ServiceNotifier
+from firmware_host.zenoh_session import undeclare_all
 
 log = logging.getLogger(__name__)
 
@@ -200,7 +201,11 @@ class Coordinator:
                  self.robot_hash[:12], self.request_key)
 
     def close(self, reason: str = "coordinator shutting down") -> None:
-        """Stop motion on its path (authority pulled in), wait for the pull-in to take effect, undeclare."""
+        """Stop motion on its path (authority pulled in), wait for the pull-in to take effect, undeclare.
+
+        Idempotent: a second call does nothing."""
+        if self._stopping.is_set():
+            return
         move = self.runner.active()
         self.runner.pull_in(reason)
         self.jogs.stop_all()
@@ -210,12 +215,7 @@ class Coordinator:
             while self.clock() < deadline:
                 time.sleep(0.005)
         self._stopping.set()
-        for entity in reversed(self._declared):
-            try:
-                entity.undeclare()
-            except zenoh.ZError as error:
-                log.debug("undeclare: %s", error)
-        self._declared.clear()
+        undeclare_all(self._declared)
         for thread in self._threads:
             if thread.is_alive():
                 thread.join(timeout=2.0)

@@ -231,20 +231,9 @@ def test_no_tether_agent_and_a_tether_agent_named_like_a_truck(tmp_path: Path):
 
 
 @pytest.mark.timeout(60)
-def test_shutdown_holds_a_moving_tether(tmp_path: Path):
-    keyring = generate_key_file(tmp_path / "keys.toml", "k1")
-    endpoint = free_tcp_endpoint()
-    session = open_session(listen=[endpoint])
-    coordinator = Coordinator(session, load_site(SITE_FILE), load_robot(ROBOT_FILE), keyring,
-                              state_dir=tmp_path / "state", tether_agent=AGENT)
-    coordinator.start()
-    peer = TetherPeer(endpoint, keyring)
-    try:
-        wait_for(lambda: coordinator.fleet.clock_estimate(AGENT) is not None, 10.0, "clock sync with the peer")
-        peer.rate_mps = 0.1
-        wait_for(lambda: _tether(coordinator)["busy"], 5.0, "the tether seen moving")
-        coordinator.close()
-        wait_for(lambda: peer.sent(p.Hold), 5.0, "Hold at the peer")
-    finally:
-        peer.close()
-        session.close()
+def test_shutdown_holds_a_moving_tether(rig):
+    coordinator, peer = rig
+    peer.rate_mps = 0.1
+    wait_for(lambda: _tether(coordinator)["busy"], 5.0, "the tether seen moving")
+    coordinator.close()  # the rig's own close afterwards does nothing
+    wait_for(lambda: peer.sent(p.Hold), 5.0, "Hold at the peer")
