@@ -105,6 +105,20 @@ def _payload_is(coordinator: Coordinator, kg: float, carrying: bool) -> None:
 
 
 @pytest.mark.timeout(60)
+def test_an_unhomed_tether_measures_no_payload(rig):
+    """Before homing the drum's layer radius is unknown, so its torque is no tension: the 17.5 kg that a
+    15 kg daughter reads at the wrong radius must never reach the planning model."""
+    coordinator, peer = rig
+    _payload_is(coordinator, 15.0, True)
+    peer.tension_n, peer.homed = 172.0, False
+    wait_for(lambda: _tether(coordinator)["payload_source"] == "last known (winch not homed)", 5.0, "unhomed seen")
+    assert _tether(coordinator)["payload_kg"] == 15.0
+    assert coordinator.tether.planning_robot().platform.mass_kg == ROBOT_MASS_KG + 15.0
+    peer.homed = True
+    _payload_is(coordinator, 17.5, True)  # homed: the tension is the tether's again
+
+
+@pytest.mark.timeout(60)
 def test_payload_follows_the_tension_with_hysteresis(rig):
     coordinator, peer = rig
     _payload_is(coordinator, 15.0, True)  # 147 N / g = 14.99 kg, in 0.5 kg steps
