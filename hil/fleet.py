@@ -11,9 +11,11 @@ one HIL truck file per truck whose homing length is the pair's length at the sta
   each with its own clock offset and drift.
 
 Everything is on 127.0.0.1 with multicast scouting off. ``stop()`` ends every process (SIGTERM, then
-SIGKILL after a grace period), also when a start fails half way. ``kill`` and ``restart`` play a crash and
-a reboot of one process (an agent restarts on the same truck file and state directory, so its homing
-survives; the coordinator on the same port and state directory, so its e-stop latch survives).
+SIGKILL after a grace period), also when a start fails half way; if this process dies without ``stop()``
+(SIGKILLed by a timeout), the kernel sends every one SIGTERM (``hil.orphan_guard``). ``kill`` and
+``restart`` play a crash and a reboot of one process (an agent restarts on the same truck file and state
+directory, so its homing survives; the coordinator on the same port and state directory, so its e-stop
+latch survives).
 
 The operator's side of a run (wait for a status condition, home every pair at the start pose, start a
 move and retry a start refused for timing, wait for a move to end) is in the functions below the class,
@@ -47,6 +49,7 @@ from firmware_host import protocol as p
 from firmware_host.keys import generate_key_file
 from firmware_host.zenoh_session import free_tcp_endpoint
 from hil.link_proxy import LinkProxy
+from hil.orphan_guard import guarded_popen
 
 if TYPE_CHECKING:
     from coordinator.cli.fleet import CoordinatorClient
@@ -132,14 +135,15 @@ class HilFleet:
         return files
 
     def _spawn(self, name: str, argv: list[str], stdin: int | None = None, stdout: Any = None) -> FleetProcess:
-        """Start one process; a restarted one logs to ``NAME-2.log``, ``NAME-3.log``, ..."""
+        """Start one process in its own session, to die with this one (``hil.orphan_guard``); a restarted
+        one logs to ``NAME-2.log``, ``NAME-3.log``, ..."""
         self._argv[name] = argv
         self._starts[name] = self._starts.get(name, 0) + 1
         suffix = "" if self._starts[name] == 1 else f"-{self._starts[name]}"
         log_path = self.workdir / f"{name}{suffix}.log"
         log_file = log_path.open("w")
-        process = subprocess.Popen(argv, stdin=stdin, stdout=stdout or log_file, stderr=log_file, text=True,
-                                   cwd=self.workdir, start_new_session=True)
+        process = guarded_popen(argv, stdin=stdin, stdout=stdout or log_file, stderr=log_file, text=True,
+                                cwd=self.workdir, start_new_session=True)
         log_file.close()
         entry = FleetProcess(name, process, log_path)
         self.processes[name] = entry
