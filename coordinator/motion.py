@@ -15,7 +15,9 @@ The protocol's semantics (``firmware_host.playback`` implements the truck side):
   every truck ramp from the same T_a instead of extending some of them.
 - A stop (operator, fault, lost truck, stale telemetry, snag) *pulls in* authority:
   ``Authority(until = min(T_a, now + stop_lead_s))`` to every reachable truck, same ramp, so all trucks
-  ramp from the same instant and the end-effector stops on its path.
+  ramp from the same instant and the end-effector stops on its path. When a truck can no longer be heard
+  (telemetry stale: a frozen or dropped link) it goes on to the T_a it last reported and ramps from
+  there by itself: the others are pulled in to that instant instead, if it is still ahead.
 - A move is ``done`` once every truck has finished it (its last authority's ramp is over: a truck refuses
   the next move's chunks before) and the estimate is within ``arrival_tolerance_m`` of the target
   (``failed`` if it is not within ``settle_timeout_s`` after that); ``stopped`` once a pulled-in or
@@ -239,10 +241,11 @@ class MoveRunner:
                 unreachable.append(f"{truck} ({error})")
         return unreachable
 
-    def tick(self, problems: Sequence[str]) -> None:
+    def tick(self, problems: Sequence[str], not_before_s: float | None = None) -> None:
         """One supervision step: pull in on any problem, else stream and extend; finish moves.
 
-        ``problems`` are the fleet's current reasons not to move (empty when healthy).
+        ``problems`` are the fleet's current reasons not to move (empty when healthy); ``not_before_s`` is
+        passed on to ``pull_in`` (the authority a truck that can no longer be heard still holds).
         """
         with self._lock:
             move = self._move
@@ -251,7 +254,7 @@ class MoveRunner:
             now = self.clock()
             if move.state == RUNNING:
                 if problems:
-                    self.pull_in("; ".join(problems))
+                    self.pull_in("; ".join(problems), not_before_s=not_before_s)
                 elif move.fully_granted():
                     pass  # authority reaches the end of the samples: the trucks finish at rest, nothing to renew
                 elif move.authority_s is not None and now >= move.authority_s - self.config.extend_guard_s:
@@ -291,9 +294,12 @@ class MoveRunner:
             if move.state != RUNNING:
                 log.info("move %s %s: %s", move.move_id, move.state, move.reason)
 
-    def pull_in(self, reason: str) -> str:
+    def pull_in(self, reason: str, not_before_s: float | None = None) -> str:
         """Stop the running move on its path: authority pulled in to now + stop lead on every truck.
 
+        ``not_before_s`` (coordinator clock): the authority that a truck out of reach still holds and will
+        ramp from on its own (a frozen or cut link). The others are pulled in to that same instant when it
+        is still ahead, so every truck ramps from one T_a and the end-effector stays on its path.
         Returns what was done (for the operator); a no-op when no move is running.
         """
         with self._lock:
@@ -307,6 +313,9 @@ class MoveRunner:
                 text += "; its authority had already lapsed, every truck is ramping"  # nothing to send
             else:
                 until_s = now + self.config.stop_lead_s
+                if not_before_s is not None and not_before_s > until_s:
+                    until_s = not_before_s
+                    text += f"; ramping with the unreachable truck's authority in {until_s - now:.2f} s"
                 if move.authority_s is not None:
                     until_s = min(until_s, move.authority_s)
                 unreachable = self._send_authority(move, until_s)

@@ -61,7 +61,7 @@ class PlannerConfig:
     tension_margin_n: float = 10.0  # per cable, kept from both ends of the tension window
     check_spacing_m: float = 0.05  # geometric check spacing along the path
     pulley_clearance_m: float = 0.5  # the control point stays this far below the lowest virtual pulley
-    stop_decel_mps2: float = 0.5  # end-effector deceleration of the stop ramp when authority lapses
+    stop_decel_mps2: float = 1.0  # end-effector peak deceleration of the stop ramp (lapse, stop, e-stop, fault)
     min_ramp_s: float = 0.2
 
     def __post_init__(self) -> None:

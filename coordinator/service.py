@@ -47,7 +47,7 @@ from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.estimator import Estimator, EstimatorConfig, PairReading
 from coordinator.fleet import FleetConfig, FleetLink
 from coordinator.kinematics import cable_rates
-from coordinator.motion import JogLeases, MotionConfig, MoveRunner
+from coordinator.motion import JogLeases, MotionConfig, Move, MoveRunner
 from coordinator.planner import MotionLimits, PathRefusal, PlannerConfig, plan_path
 from coordinator.robot import Robot, load_robot, parse_robot
 from coordinator.site import Site, load_site
@@ -328,6 +328,22 @@ class Coordinator:
     def _on_truck_lost(self, truck: str, why: str) -> None:
         self._stop_for(truck, f"truck {truck} lost: {why}")
 
+    def _unheard_authority_s(self, move: Move) -> float | None:
+        """The earliest authority (coordinator clock) last reported by a truck of ``move`` that can no longer
+        be heard (absent or telemetry stale): it plays on to that T_a and ramps by itself. None if every
+        truck is heard or none reported one for this move."""
+        reported = []
+        for view in self.fleet.views():
+            heard = view.present and view.telemetry_age_s is not None \
+                and view.telemetry_age_s <= self.config.fleet.telemetry_max_age_s
+            telemetry, estimate = view.telemetry, self.fleet.clock_estimate(view.name)
+            if (heard or view.name not in move.trucks or telemetry is None or estimate is None
+                    or telemetry.move_id != move.move_id):
+                continue
+            reported.extend(estimate.to_coordinator_s(winch.authority_until_s) for winch in telemetry.winches
+                            if winch.authority_until_s is not None)
+        return min(reported, default=None)
+
     def _supervise(self) -> None:
         while not self._stopping.wait(self.config.supervise_period_s):
             self._supervised_s = self.clock()
@@ -341,7 +357,7 @@ class Coordinator:
                 problems = self._fleet_problems(running=True)
                 if state is None:  # e.g. lengths the model cannot explain: a sensing fault or a slipped cable
                     problems.append(f"position estimate lost: {self.estimator.error}")
-                self.runner.tick(problems)
+                self.runner.tick(problems, not_before_s=self._unheard_authority_s(move) if problems else None)
                 self.runner.check_arrival(None if state is None else state.position_m)
             except Exception:  # the supervisor must keep running; a failure here is a bug to see in the log
                 log.exception("supervisor cycle failed")

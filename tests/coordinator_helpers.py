@@ -129,6 +129,7 @@ class TruckPeer:
         self.tension_scale: dict[str, float] = {}
         self.max_speed_mps = 3.0  # advertised in Presence
         self.frozen = threading.Event()  # set: publish nothing (a hung agent whose session stays up)
+        self.reported_authority_s: float | None = None  # truck clock, in the latest telemetry published
         pairs = [index for index, pair in enumerate(robot.pairs) if pair.truck == truck]
         lengths = inverse_kinematics(robot, np.array(position_m))[0]
         tensions = cable_tensions(robot, np.array(position_m)).pair_tension_n[0]
@@ -181,16 +182,18 @@ class TruckPeer:
         except (PlaybackError, ValueError) as error:
             self.playback_errors.append(str(error))
 
-    def _winch_state(self, name: str) -> tuple[float, float]:
-        """(length, rate) now: the playback's setpoint when following, else the held length."""
+    def _winch_state(self, name: str) -> tuple[float, float, float | None]:
+        """(length, rate, authority T_a) now: the playback's setpoint and authority when following, else the
+        held length and no authority."""
         length, _ = self.winches[name]
         with self._lock:
             playback = self.playbacks.get(name)
             setpoint = playback.sample(self.clock.now()) if playback is not None else None
+            authority_s = playback.authority_until_s if playback is not None else None
         if setpoint is None:
-            return length, 0.0
+            return length, 0.0, authority_s
         self.winches[name] = (setpoint.length_m, self.winches[name][1])
-        return setpoint.length_m, setpoint.rate_mps
+        return setpoint.length_m, setpoint.rate_mps, authority_s
 
     def commands(self, kind: type = object, move_id: str | None = None) -> list[Received]:
         """The accepted commands of one type (of one move, if given), in arrival order."""
@@ -211,10 +214,15 @@ class TruckPeer:
         while not self._stop.wait(self.telemetry_period_s):
             if self.frozen.is_set():
                 continue
-            winches = [p.WinchTelemetry(name, *self._winch_state(name),
-                                        tension * self.tension_scale.get(name, 1.0), "operation_enabled", self.homed)
-                       for name, (_, tension) in self.winches.items()]
-            self._put("telemetry", p.Telemetry(self.truck, winches, robot_hash=self.robot_hash))
+            winches = []
+            for name, (_, tension) in self.winches.items():
+                length_m, rate_mps, authority_s = self._winch_state(name)
+                winches.append(p.WinchTelemetry(name, length_m, rate_mps, tension * self.tension_scale.get(name, 1.0),
+                                                "operation_enabled", self.homed, authority_until_s=authority_s))
+            with self._lock:
+                move_id = next((playback.move_id for playback in self.playbacks.values()), "")
+            self._put("telemetry", p.Telemetry(self.truck, winches, move_id, robot_hash=self.robot_hash))
+            self.reported_authority_s = winches[0].authority_until_s if winches else None
             if self.clock.now() >= next_presence_s:
                 next_presence_s = self.clock.now() + self.heartbeat_period_s
                 limits = [generous_limits(winch, self.max_speed_mps) for winch in self.winches]

@@ -326,3 +326,28 @@ def test_sigterm_pulls_authority_in_then_exits_zero(rig: Rig):
         grant = pulled_in(peer, reply.move_id)
         assert grant is not None, name
         assert grant == peer.commands(p.Authority)[-1].body  # the last word: authority ends
+
+
+@pytest.mark.timeout(90)
+def test_an_unheard_truck_ramps_from_its_own_authority_and_the_others_join_it(following_rig: Rig):
+    """A truck whose telemetry stops (a frozen link) plays on to the T_a it last reported and ramps by itself:
+    the others are pulled in to that same instant while it is ahead, else as soon as they can be."""
+    rig = following_rig
+    rig.wait_ready()
+    move = rig.start_move((-1.0, 0.5, 3.2))
+    frozen = rig.peers["t2"]
+    frozen.frozen.set()
+    for name in ("t1", "t3"):
+        wait_for(lambda name=name: pulled_in(rig.peers[name], move.move_id), 5.0, f"pull-in on {name}")
+    assert frozen.reported_authority_s is not None
+    reported_s = coordinator_instant(frozen, frozen.reported_authority_s)
+    stop_lead_s = 0.05  # MotionConfig.stop_lead_s
+    for name in ("t1", "t3"):
+        peer = rig.peers[name]
+        pull = next(r for r in peer.commands(p.Authority, move.move_id) if r.body == pulled_in(peer, move.move_id))
+        until_s, arrived_s = coordinator_instant(peer, pull.body.until_s), coordinator_instant(peer, pull.time_s)
+        if reported_s > arrived_s + stop_lead_s + 0.01:  # still ahead when the coordinator acted: matched
+            assert until_s == pytest.approx(reported_s, abs=3e-3), (name, until_s - reported_s)
+        else:  # already (nearly) due: as soon as possible, never before it
+            assert reported_s - 3e-3 <= until_s <= arrived_s + stop_lead_s + 3e-3, (name, until_s, reported_s)
+    assert "truck t2: telemetry" in rig.status()["move"]["reason"]
