@@ -2,18 +2,31 @@
 
 One exchange gives four timestamps: t1 (coordinator sends), t2 (truck receives), t3 (truck replies),
 t4 (coordinator receives); t1, t4 in the coordinator's clock, t2, t3 in the truck's. Its round-trip
-delay is ``(t4 - t1) - (t3 - t2)`` and its offset estimate ``((t2 - t1) + (t3 - t4)) / 2`` (truck minus
-coordinator), wrong by at most half the delay whatever the asymmetry. ``ClockEstimator`` keeps a window
-of exchanges, fits offset and drift (a least-squares line through the offsets of the lowest-delay
-exchanges against their midpoints; drift 0 until they span 2 s) and bounds its error: each offset is
-within half its delay of the truth, so the line's prediction at time t is within sum |w_i(t)| delay_i / 2
-(w_i(t) the least-squares weights, growing as t moves away from the exchanges), plus the fit residual,
-plus, before drift is fitted, the drift bound times the age. ``ClockPoller`` polls every truck over Zenoh and
-refuses a move while any truck's bound exceeds 1 ms (``require_synchronised``).
+delay is ``d = (t4 - t1) - (t3 - t2)`` and its offset ``o = ((t2 - t1) + (t3 - t4)) / 2`` (truck minus
+coordinator): whatever the asymmetry of the two legs, the true offset at the exchange's midpoint lies in
+``o +- h`` with ``h = d / 2 + slope_max (t4 - t1)`` (the second term, under a microsecond, covers the
+offset moving during the exchange).
+
+``ClockEstimator`` turns a window of such intervals into a rigorous bound under one assumption: the
+offset's rate (the relative drift of the two clocks) stays within ``drift_wander_ppm`` of some constant
+``r`` with ``|r| <= drift_bound_ppm`` over the window (quartz: tens of ppm, wandering far less than 1 ppm
+in a minute). Every pair of exchanges then bounds ``r`` (their intervals must be joined by a line of that
+slope); those bounds are exact for this model, and no ``r`` fitting them all (an empty range) means the
+truck's clock stepped or left the model: the older exchanges are dropped (``restarts`` counts it) and the
+estimate restarts from the latest ones that agree. To give the offset at time t, each exchange's interval
+is carried to t with every slope the drift range allows and the intervals are intersected
+(Marzullo-style: the lowest-delay recent exchanges set the width); the estimate is the midpoint of the
+intersection and ``uncertainty_s`` its half-width, which contains the true offset whenever the model holds.
+The drift reported (used to map times a little ahead) is the least-squares slope of the lowest-delay
+exchanges once they span ``MIN_DRIFT_SPAN_S`` (0 before), clamped into the feasible range.
+
+``ClockPoller`` polls every truck over Zenoh and refuses a move while any truck's bound exceeds 1 ms
+(``require_synchronised``).
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -30,8 +43,9 @@ from firmware_host.protocol import ClockReply, ClockRequest, Outbox, ProtocolErr
 logger = logging.getLogger(__name__)
 
 DEFAULT_MAX_UNCERTAINTY_S = 1e-3
-DEFAULT_DRIFT_BOUND_PPM = 200.0  # worst drift assumed before it can be fitted (quartz: tens of ppm)
-MIN_DRIFT_SPAN_S = 2.0  # exchanges must span this long before drift is fitted
+DEFAULT_DRIFT_BOUND_PPM = 200.0  # largest relative drift of two clocks believed (quartz: tens of ppm)
+DEFAULT_DRIFT_WANDER_PPM = 1.0  # how far the drift may wander from constant over the window (temperature)
+MIN_DRIFT_SPAN_S = 2.0  # the lowest-delay exchanges must span this long before drift is fitted
 
 
 @dataclass(frozen=True)
@@ -85,67 +99,120 @@ class ClockEstimator:
 
     def __init__(
         self,
-        window: int = 64,
+        window: int = 128,
         best_fraction: float = 0.5,
         min_samples: int = 4,
         drift_bound_ppm: float = DEFAULT_DRIFT_BOUND_PPM,
         max_delay_s: float = 0.1,
+        drift_wander_ppm: float = DEFAULT_DRIFT_WANDER_PPM,
     ) -> None:
         if window < min_samples or min_samples < 1 or not 0 < best_fraction <= 1:
             raise ValueError("need window >= min_samples >= 1 and 0 < best_fraction <= 1")
+        if not (drift_bound_ppm > 0 and drift_wander_ppm >= 0 and max_delay_s > 0):  # NaN fails too
+            raise ValueError("need drift_bound_ppm > 0, drift_wander_ppm >= 0 and max_delay_s > 0")
         self.best_fraction = best_fraction
         self.min_samples = min_samples
         self.drift_bound_ppm = drift_bound_ppm
+        self.drift_wander_ppm = drift_wander_ppm
         self.max_delay_s = max_delay_s
         self.rejected = 0
-        self._samples: deque[ClockSample] = deque(maxlen=window)
+        self.restarts = 0  # times an exchange disagreed with the window (clock step): older exchanges dropped
+        self._drift_bound = drift_bound_ppm * 1e-6
+        self._wander = drift_wander_ppm * 1e-6
+        # One row per exchange kept: midpoint, offset, half-width of the true offset's interval, delay.
+        self._rows: deque[tuple[float, float, float, float]] = deque(maxlen=window)
+        self._drift_range = (-self._drift_bound, self._drift_bound)  # feasible mean drift of the window
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
-        return len(self._samples)
+        return len(self._rows)
 
     def add(self, sample: ClockSample) -> bool:
-        """Record an exchange; False (and counted) if it is inconsistent or slower than ``max_delay_s``."""
+        """Record an exchange; False (and counted) if it is inconsistent or slower than ``max_delay_s``.
+
+        An exchange no drift within the model can reconcile with the window (a clock step) is kept and the
+        older exchanges it disagrees with are dropped, ``restarts`` counting it.
+        """
         values = (sample.t1_s, sample.t2_s, sample.t3_s, sample.t4_s)
         valid = all(math.isfinite(v) for v in values) and sample.t4_s >= sample.t1_s and sample.t3_s >= sample.t2_s
         if not valid or not 0 <= sample.delay_s <= self.max_delay_s:
             self.rejected += 1
             return False
+        slope_bound = self._drift_bound + self._wander  # the offset moves at most this fast during the exchange
+        half_width = sample.delay_s / 2 + slope_bound * (sample.t4_s - sample.t1_s)
         with self._lock:
-            self._samples.append(sample)
+            self._rows.append((sample.midpoint_s, sample.offset_s, half_width, sample.delay_s))
+            rows = np.array(self._rows)
+            drift_range = self._feasible_drift(rows)
+            if drift_range is None:
+                # Consistency only improves as exchanges are dropped, and one alone is always consistent:
+                # bisect for the longest consistent tail.
+                consistent, inconsistent = len(rows) - 1, 0
+                while consistent - inconsistent > 1:
+                    middle = (consistent + inconsistent) // 2
+                    if self._feasible_drift(rows[middle:]) is None:
+                        inconsistent = middle
+                    else:
+                        consistent = middle
+                for _ in range(consistent):
+                    self._rows.popleft()
+                drift_range = self._feasible_drift(rows[consistent:])
+                self.restarts += 1
+            self._drift_range = drift_range
         return True
+
+    def _feasible_drift(self, rows: np.ndarray) -> tuple[float, float] | None:
+        """The range of mean drift (dimensionless) every pair of exchanges allows; None if it is empty."""
+        rows = rows[np.argsort(rows[:, 0], kind="stable")]
+        midpoints, lower, upper = rows[:, 0], rows[:, 1] - rows[:, 2], rows[:, 1] + rows[:, 2]
+        first, second = _pairs(len(rows))
+        span = midpoints[second] - midpoints[first]
+        apart = span > 0
+        together = ~apart  # same midpoint: their intervals must overlap
+        if np.any(lower[second][together] > upper[first][together]) or np.any(
+            lower[first][together] > upper[second][together]
+        ):
+            return None
+        low, high = -self._drift_bound, self._drift_bound
+        if np.any(apart):
+            first, second, span = first[apart], second[apart], span[apart]
+            low = max(low, float(np.max((lower[second] - upper[first]) / span)) - self._wander)
+            high = min(high, float(np.min((upper[second] - lower[first]) / span)) + self._wander)
+        return (low, high) if low <= high else None
+
+    def _fitted_drift(self, rows: np.ndarray) -> float:
+        """Least-squares slope of the lowest-delay exchanges' offsets (dimensionless); 0 over a short span."""
+        count = max(self.min_samples, math.ceil(self.best_fraction * len(rows)))
+        best = rows[np.argsort(rows[:, 3], kind="stable")[:count]]
+        midpoints, offsets = best[:, 0], best[:, 1]
+        if float(midpoints.max() - midpoints.min()) < MIN_DRIFT_SPAN_S:
+            return 0.0
+        x = midpoints - midpoints.mean()
+        return float(np.sum(x * (offsets - offsets.mean())) / np.sum(x**2))
 
     def estimate(self, at_s: float) -> ClockEstimate | None:
         """The estimate at coordinator-clock time ``at_s``; None before ``min_samples`` exchanges."""
         with self._lock:
-            samples = list(self._samples)
-        if len(samples) < self.min_samples:
+            rows = np.array(self._rows)
+            drift_low, drift_high = self._drift_range
+        if len(rows) < self.min_samples:
             return None
-        delays = np.array([s.delay_s for s in samples])
-        count = max(self.min_samples, math.ceil(self.best_fraction * len(samples)))
-        best = np.argsort(delays, kind="stable")[:count]
-        midpoints = np.array([samples[i].midpoint_s for i in best])
-        offsets = np.array([samples[i].offset_s for i in best])
-        half_delays = delays[best] / 2
-        reference = float(midpoints.mean())
-        x = midpoints - reference
-        spread = float(np.sum(x**2))
-        if float(midpoints.max() - midpoints.min()) >= MIN_DRIFT_SPAN_S:
-            slope = float(np.sum(x * offsets) / spread)
-            # Least-squares prediction at at_s is sum_i w_i offset_i.
-            weights = 1.0 / count + (at_s - reference) * x / spread
-            drift_error = 0.0
-        else:
-            slope = 0.0
-            weights = np.full(count, 1.0 / count)
-            drift_error = self.drift_bound_ppm * 1e-6 * float(np.mean(np.abs(at_s - midpoints)))
-        intercept = float(offsets.mean())
-        offset = intercept + slope * (at_s - reference)
-        rms = float(np.sqrt(np.mean((offsets - (intercept + slope * x)) ** 2)))
-        # Each exchange's offset is within half its delay of the truth, whatever the asymmetry, so the
-        # prediction is within sum |w_i| delay_i / 2; the residual covers a clock that is not linear.
-        uncertainty = float(np.sum(np.abs(weights) * half_delays)) + rms + drift_error
-        return ClockEstimate(at_s, offset, slope * 1e6, uncertainty, float(delays.min()), len(samples))
+        midpoints, offsets, half_widths = rows[:, 0], rows[:, 1], rows[:, 2]
+        # Carry each interval to at_s with the extreme slopes the drift range and its wander allow.
+        age = at_s - midpoints
+        slow, fast = (drift_low - self._wander) * age, (drift_high + self._wander) * age
+        low = float(np.max(offsets - half_widths + np.minimum(slow, fast)))
+        high = float(np.min(offsets + half_widths + np.maximum(slow, fast)))
+        drift = min(max(self._fitted_drift(rows), drift_low), drift_high)
+        # high >= low whenever the drift range is not empty; max() only absorbs rounding.
+        return ClockEstimate(at_s, (low + high) / 2, drift * 1e6, max(0.0, (high - low) / 2),
+                             float(rows[:, 3].min()), len(rows))
+
+
+@functools.cache
+def _pairs(count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index arrays (i, j) of every pair i < j among ``count`` items (cached: the window's sizes are few)."""
+    return np.triu_indices(count, 1)
 
 
 def request_clock_sample(
@@ -229,8 +296,13 @@ class ClockPoller:
                 estimator = self.estimators.get(truck)
                 if estimator is None:
                     continue
+                restarts = estimator.restarts
                 if sample is None or not estimator.add(sample):
                     self.failures[truck] += 1
+                elif estimator.restarts > restarts:
+                    logger.warning("truck %s: clock exchange disagrees with the earlier ones beyond any drift of "
+                                   "%g ppm (a clock step?): estimate restarted from its last %d exchanges",
+                                   truck, estimator.drift_bound_ppm, len(estimator))
 
     def start(self) -> ClockPoller:
         """Poll every ``period_s`` on a daemon thread until ``close``."""

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from coordinator.clocksync import ClockEstimate, ClockEstimator, ClockPoller, ClockSample, request_clock_sample
 from coordinator.errors import InputError, Refusal
@@ -16,30 +20,82 @@ from firmware_host.protocol import Outbox, declare_clock_responder, truck_key
 SITE = "test-site"
 
 
+@dataclass(frozen=True)
+class SimulatedClock:
+    """A truck clock against the coordinator's time c: offset + c (1 + drift) + a sinusoidal drift wander
+    (amplitude ``wander_ppm``) + a step of ``step_s`` at ``step_at_s``."""
+
+    offset_s: float
+    drift_ppm: float
+    wander_ppm: float = 0.0
+    wander_period_s: float = 7.0
+    step_at_s: float = math.inf
+    step_s: float = 0.0
+
+    def true_offset_s(self, c: float) -> float:
+        """Truck minus coordinator clock at coordinator time ``c``."""
+        wander = self.wander_ppm * 1e-6 * self.wander_period_s / (2 * math.pi) * math.sin(2 * math.pi * c /
+                                                                                           self.wander_period_s)
+        return self.offset_s + c * self.drift_ppm * 1e-6 + wander + (self.step_s if c >= self.step_at_s else 0.0)
+
+    def exchange(self, t1: float, forward_s: float, processing_s: float, backward_s: float) -> ClockSample:
+        """The four timestamps of an exchange sent at ``t1`` with these legs (coordinator-clock durations)."""
+        received, replied = t1 + forward_s, t1 + forward_s + processing_s
+        return ClockSample(t1, received + self.true_offset_s(received), replied + self.true_offset_s(replied),
+                           replied + backward_s)
+
+
+def random_legs(rng: np.random.Generator, forward_share: float = 0.5, slow_fraction: float = 0.0
+                ) -> tuple[float, float, float]:
+    """Forward, processing and backward times: a 0.2 ms least round trip split ``forward_share`` to the
+    forward leg (asymmetric), each leg plus an exponential queueing delay of its own mean, a ``slow_fraction``
+    of the exchanges 5-80 ms late on one leg."""
+    forward = 0.2e-3 * forward_share + rng.exponential(rng.choice([20e-6, 60e-6, 200e-6]))
+    backward = 0.2e-3 * (1 - forward_share) + rng.exponential(rng.choice([20e-6, 60e-6, 200e-6]))
+    if rng.random() < slow_fraction:
+        if rng.random() < 0.5:
+            forward += rng.uniform(5e-3, 80e-3)
+        else:
+            backward += rng.uniform(5e-3, 80e-3)
+    return forward, rng.uniform(10e-6, 50e-6), backward
+
+
 def synthetic_samples(offset_s: float, drift_ppm: float, count: int, period_s: float, seed: int = 0,
                       outliers: int = 0) -> list[ClockSample]:
-    """Exchanges with a remote clock r(c) = offset + c (1 + drift), asymmetric random delays."""
+    """Exchanges every ``period_s`` from c = 10 s with a skewed clock; ``outliers`` of them 5-30 ms slow."""
     rng = np.random.default_rng(seed)
-
-    def remote(c: float) -> float:
-        return offset_s + c * (1 + drift_ppm * 1e-6)
-
-    samples = []
+    clock = SimulatedClock(offset_s, drift_ppm)
     slow = set(rng.choice(count, size=outliers, replace=False)) if outliers else set()
+    samples = []
     for k in range(count):
-        t1 = 10.0 + k * period_s
-        forward = 80e-6 + rng.exponential(60e-6) + (rng.uniform(5e-3, 30e-3) if k in slow else 0.0)
-        backward = 120e-6 + rng.exponential(40e-6)
-        processing = rng.uniform(10e-6, 50e-6)
-        t2 = remote(t1 + forward)
-        t3 = t2 + processing * (1 + drift_ppm * 1e-6)
-        t4 = t1 + forward + processing + backward
-        samples.append(ClockSample(t1, t2, t3, t4))
+        forward, processing, backward = random_legs(rng)
+        if k in slow:
+            forward += rng.uniform(5e-3, 30e-3)
+        samples.append(clock.exchange(10.0 + k * period_s, forward, processing, backward))
     return samples
 
 
 def true_offset(offset_s: float, drift_ppm: float, c: float) -> float:
-    return offset_s + c * drift_ppm * 1e-6
+    return SimulatedClock(offset_s, drift_ppm).true_offset_s(c)
+
+
+def run_link(clock: SimulatedClock, estimator: ClockEstimator, rng: np.random.Generator, count: int,
+             slow_fraction: float, forward_share: float = 0.5, max_silence_s: float = 3.0, on_estimate=None) -> None:
+    """Feed ``count`` exchanges, the k-th sent at c = 100 s + k 0.1 s + up to 40 ms of jitter; after each,
+    check the truth is within the bound now and after a silence of up to ``max_silence_s``, and pass
+    (k, sample, estimate now) to ``on_estimate``."""
+    for index in range(count):
+        forward, processing, backward = random_legs(rng, forward_share, slow_fraction)
+        sample = clock.exchange(100.0 + 0.1 * index + rng.uniform(0.0, 0.04), forward, processing, backward)
+        assert estimator.add(sample)
+        for at_s in (sample.t4_s, sample.t4_s + rng.uniform(0.0, max_silence_s)):
+            estimate = estimator.estimate(at_s)
+            if estimate is None:
+                continue
+            error = abs(estimate.offset_s - clock.true_offset_s(at_s))
+            assert error <= estimate.uncertainty_s + 1e-12, (index, at_s - sample.t4_s, error, estimate)
+        if on_estimate is not None:
+            on_estimate(index, sample, estimator.estimate(sample.t4_s))
 
 
 def test_one_exchange():
@@ -118,6 +174,81 @@ def test_estimate_maps_both_ways():
     assert estimate.to_coordinator_s(estimate.to_truck_s(123.4)) == pytest.approx(123.4, abs=1e-12)
 
 
+# ------------------------------------------------------------------------ the bound's properties
+
+offsets_s = st.floats(-1.0, 1.0)
+drifts_ppm = st.floats(-100.0, 100.0)
+seeds = st.integers(0, 2**32 - 1)
+
+
+@settings(max_examples=30, deadline=None)
+@given(offset_s=offsets_s, drift_ppm=drifts_ppm, wander_ppm=st.floats(0.0, 0.9), seed=seeds,
+       slow_fraction=st.sampled_from([0.0, 0.05, 0.3]), forward_share=st.floats(0.02, 0.98))
+def test_truth_always_within_a_tight_bound(offset_s, drift_ppm, wander_ppm, seed, slow_fraction, forward_share):
+    """Asymmetric random delays (the least round trip 0.2 ms, split unevenly), some 5-80 ms late, a drift
+    wandering within the model: the true offset is inside estimate +- uncertainty at every exchange and
+    after silences, the bound is under 0.3 ms once ten exchanges are in, and nothing reads as a step."""
+    clock = SimulatedClock(offset_s, drift_ppm, wander_ppm)
+    estimator = ClockEstimator()
+    bounds = []
+
+    def record(index, sample, estimate):
+        if index >= 10:
+            bounds.append(estimate.uncertainty_s)
+
+    run_link(clock, estimator, np.random.default_rng(seed), 160, slow_fraction, forward_share,
+             on_estimate=record)
+    assert estimator.restarts == 0
+    assert max(bounds) < 0.3e-3, max(bounds)
+    assert np.median(bounds) < 0.2e-3
+
+
+@settings(max_examples=20, deadline=None)
+@given(offset_s=offsets_s, drift_ppm=drifts_ppm, seed=seeds,
+       step_s=st.one_of(st.floats(2e-3, 10.0), st.floats(-10.0, -2e-3)), step_index=st.integers(5, 60))
+def test_a_clock_step_restarts_the_estimate(offset_s, drift_ppm, seed, step_s, step_index):
+    """A step of the truck's clock: the first exchange after it drops the window (no estimate until
+    ``min_samples`` agree), and the bound holds and is tight again on the new clock."""
+    rng = np.random.default_rng(seed)
+    estimator = ClockEstimator(min_samples=4)
+    # The step falls between the exchanges step_index - 1 (over by 100 s + (step_index - 1) 0.1 s + 45 ms)
+    # and step_index; no estimate is checked across it before an exchange sees it.
+    clock = SimulatedClock(offset_s, drift_ppm, step_at_s=100.0 + (step_index - 0.5) * 0.1, step_s=step_s)
+    after = []
+
+    def record(index, sample, estimate):
+        if index == step_index - 1:
+            assert estimator.restarts == 0 and estimate is not None
+        if index >= step_index:
+            assert estimator.restarts == 1
+            after.append(estimate)
+
+    run_link(clock, estimator, rng, step_index + 30, 0.0, max_silence_s=0.0, on_estimate=record)
+    assert [e is None for e in after[:4]] == [True, True, True, False]  # min_samples exchanges on the new clock
+    assert max(e.uncertainty_s for e in after[12:]) < 0.3e-3
+
+
+def test_bound_is_the_best_recent_exchange_not_an_average():
+    """One quiet exchange among slow ones (a loaded machine): the bound is about its half delay, carried
+    forward by the drift range, while the old fit's average-based bound would be milliseconds."""
+    clock = SimulatedClock(0.02, 50.0)
+    estimator = ClockEstimator()
+    rng = np.random.default_rng(7)
+    for k in range(60):
+        forward, processing, backward = random_legs(rng)
+        forward, backward = forward + 1e-3, backward + 1e-3  # round trips >= 2.2 ms
+        if k == 57:
+            forward, backward = 100e-6, 100e-6
+        estimator.add(clock.exchange(10.0 + 0.1 * k, forward, processing, backward))
+    now = 10.0 + 0.1 * 60
+    estimate = estimator.estimate(now)
+    assert estimate.min_delay_s < 0.25e-3
+    assert abs(estimate.offset_s - clock.true_offset_s(now)) <= estimate.uncertainty_s
+    # The quiet exchange's half delay (~0.12 ms) carried 0.3 s at the drift bound (200 ppm: 2 ms round trips
+    # over 6 s do not pin the drift down): under half the least slow round trip.
+    assert estimate.uncertainty_s < 0.2e-3
+
+
 # ------------------------------------------------------------------------------------ zenoh
 
 
@@ -144,6 +275,26 @@ def wait_for(condition, timeout_s: float, what: str):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def true_offset_now(truck_clock: Clock) -> tuple[float, float, float]:
+    """(coordinator time, the truck's true offset then, its tolerance): the truck clock read between two
+    monotonic reads, retried until they are 20 us apart (a loaded machine may preempt in between)."""
+    while True:
+        before = time.monotonic()
+        truck_s = truck_clock.now()
+        after = time.monotonic()
+        if after - before < 20e-6:
+            return before, truck_s - (before + after) / 2, (after - before) / 2 + 1e-7
+
+
+def check_within_bound(poller: ClockPoller, truck_clock: Clock, truck: str) -> tuple[float, float]:
+    """The truck's (error, claimed bound) now, asserting the bound holds."""
+    at_s, truth_s, tolerance_s = true_offset_now(truck_clock)
+    estimate = poller.estimators[truck].estimate(at_s)
+    error = abs(estimate.offset_s - truth_s)
+    assert error <= estimate.uncertainty_s + tolerance_s, (error, estimate)
+    return error, estimate.uncertainty_s
+
+
 @pytest.mark.timeout(30)
 @pytest.mark.parametrize(("offset_s", "drift_ppm"), [(0.05, 100.0), (-0.05, -100.0)])
 def test_zenoh_round_trip_estimates_a_skewed_truck_clock(link, offset_s, drift_ppm):
@@ -160,16 +311,40 @@ def test_zenoh_round_trip_estimates_a_skewed_truck_clock(link, offset_s, drift_p
 
             estimate = wait_for(synchronised, 20.0, "20 exchanges and a 1 ms bound")
             assert poller.require_synchronised(["t1"])["t1"].uncertainty_s < 1e-3
-            now = time.monotonic()
-            truth = truck_clock.now() - now
+            checks = []
+            for _ in range(20):  # the bound holds all along, on real round trips
+                checks.append(check_within_bound(poller, truck_clock, "t1"))
+                time.sleep(0.02)
+            now, truth, _ = true_offset_now(truck_clock)
             predicted = poller.estimate("t1").to_truck_s(now) - now
     finally:
         responder.undeclare()
-    assert abs(estimate.offset_s - truth) < 1e-3
     assert abs(predicted - truth) < 1e-3
     assert estimate.min_delay_s < 5e-3
-    print(f"offset error {abs(estimate.offset_s - truth) * 1e6:.1f} us, bound {estimate.uncertainty_s * 1e6:.1f} us, "
+    assert poller.estimators["t1"].restarts == 0
+    errors, bounds = np.array(checks).T * 1e6
+    print(f"offset error max {errors.max():.1f} us, bound median {np.median(bounds):.1f} max {bounds.max():.1f} us, "
           f"min delay {estimate.min_delay_s * 1e6:.1f} us")
+
+
+@pytest.mark.timeout(30)
+def test_zenoh_truck_clock_step_restarts_its_estimate(link):
+    coordinator, truck = link
+    truck_clock = Clock(offset_s=0.02, drift_ppm=40.0)
+    key = truck_key(SITE, "t1", "clock")
+    responder = declare_clock_responder(truck, key, truck_clock.now, Outbox("t1", clock=truck_clock.now))
+    poller = ClockPoller(coordinator, SITE, ["t1"], Outbox("coordinator"), period_s=0.02)
+    try:
+        with poller:
+            wait_for(lambda: len(poller.estimators["t1"]) >= 10, 20.0, "10 exchanges")
+            truck_clock.offset_s += 0.25  # e.g. the agent restarted its clock
+            wait_for(lambda: poller.estimators["t1"].restarts >= 1, 10.0, "the step noticed")
+            wait_for(lambda: poller.estimate("t1") is not None, 10.0, "an estimate on the stepped clock")
+            _, bound = check_within_bound(poller, truck_clock, "t1")
+    finally:
+        responder.undeclare()
+    assert poller.estimators["t1"].restarts == 1
+    assert bound < 5e-3
 
 
 @pytest.mark.timeout(30)
