@@ -15,7 +15,10 @@ The protocol's semantics (``firmware_host.playback`` implements the truck side):
   every truck ramp from the same T_a instead of extending some of them.
 - A stop (operator, fault, lost truck, stale telemetry, snag) *pulls in* authority:
   ``Authority(until = min(T_a, now + stop_lead_s))`` to every reachable truck, same ramp, so all trucks
-  ramp from the same instant and the end-effector stops on its path. When a truck can no longer be heard
+  ramp from the same instant and the end-effector stops on its path. An e-stop or a fault (a truck's, a
+  snag, a lost position estimate) pulls in with the plan's shorter ``quick_ramp_s`` instead: a faulted
+  winch stops by itself in its drive's quick-stop distance, and the sooner the others stop, the less
+  the end-effector leaves its path. When a truck can no longer be heard
   (telemetry stale: a frozen or dropped link) it goes on to the T_a it last reported and ramps from
   there by itself: the others are pulled in to that instant instead, if it is still ahead.
 - A move is ``done`` once every truck has finished it (its last authority's ramp is over: a truck refuses
@@ -89,6 +92,7 @@ class Move:
     state: str = RUNNING
     reason: str = ""
     ended_s: float | None = None
+    quick: bool = False  # pulled in with the plan's quick ramp (e-stop, fault)
 
     @property
     def end_s(self) -> float:
@@ -97,8 +101,9 @@ class Move:
 
     @property
     def ramp_s(self) -> float:
-        """The stop ramp granted with every authority of this move."""
-        return self.plan.ramp_s
+        """The stop ramp of this move's authority: the plan's, or its quick one once pulled in by an e-stop
+        or a fault."""
+        return self.plan.quick_ramp_s if self.quick else self.plan.ramp_s
 
     def streamed_end_s(self) -> float:
         """Coordinator time of the last streamed sample (t0 before any)."""
@@ -241,11 +246,11 @@ class MoveRunner:
                 unreachable.append(f"{truck} ({error})")
         return unreachable
 
-    def tick(self, problems: Sequence[str], not_before_s: float | None = None) -> None:
+    def tick(self, problems: Sequence[str], not_before_s: float | None = None, *, quick: bool = False) -> None:
         """One supervision step: pull in on any problem, else stream and extend; finish moves.
 
-        ``problems`` are the fleet's current reasons not to move (empty when healthy); ``not_before_s`` is
-        passed on to ``pull_in`` (the authority a truck that can no longer be heard still holds).
+        ``problems`` are the fleet's current reasons not to move (empty when healthy); ``not_before_s`` and
+        ``quick`` are passed on to ``pull_in``.
         """
         with self._lock:
             move = self._move
@@ -254,7 +259,7 @@ class MoveRunner:
             now = self.clock()
             if move.state == RUNNING:
                 if problems:
-                    self.pull_in("; ".join(problems), not_before_s=not_before_s)
+                    self.pull_in("; ".join(problems), not_before_s=not_before_s, quick=quick)
                 elif move.fully_granted():
                     pass  # authority reaches the end of the samples: the trucks finish at rest, nothing to renew
                 elif move.authority_s is not None and now >= move.authority_s - self.config.extend_guard_s:
@@ -294,12 +299,14 @@ class MoveRunner:
             if move.state != RUNNING:
                 log.info("move %s %s: %s", move.move_id, move.state, move.reason)
 
-    def pull_in(self, reason: str, not_before_s: float | None = None) -> str:
+    def pull_in(self, reason: str, not_before_s: float | None = None, *, quick: bool = False) -> str:
         """Stop the running move on its path: authority pulled in to now + stop lead on every truck.
 
         ``not_before_s`` (coordinator clock): the authority that a truck out of reach still holds and will
         ramp from on its own (a frozen or cut link). The others are pulled in to that same instant when it
         is still ahead, so every truck ramps from one T_a and the end-effector stays on its path.
+        ``quick``: with the plan's quick ramp (an e-stop, a fault: every truck reachable); never together
+        with ``not_before_s`` (the unreachable truck keeps the plan's ramp, so the others must too).
         Returns what was done (for the operator); a no-op when no move is running.
         """
         with self._lock:
@@ -307,11 +314,13 @@ class MoveRunner:
             now = self.clock()
             if move is None or move.state != RUNNING:
                 return "no move running"
-            text = f"move {move.move_id} stopping on its path (ramp {move.ramp_s:.2f} s): {reason}"
             unreachable = []
             if move.authority_s is not None and move.authority_s <= now:
+                text = f"move {move.move_id} stopping on its path (ramp {move.ramp_s:.2f} s): {reason}"
                 text += "; its authority had already lapsed, every truck is ramping"  # nothing to send
             else:
+                move.quick = quick and not_before_s is None
+                text = f"move {move.move_id} stopping on its path (ramp {move.ramp_s:.2f} s): {reason}"
                 until_s = now + self.config.stop_lead_s
                 if not_before_s is not None and not_before_s > until_s:
                     until_s = not_before_s

@@ -61,11 +61,12 @@ class PlannerConfig:
     tension_margin_n: float = 10.0  # per cable, kept from both ends of the tension window
     check_spacing_m: float = 0.05  # geometric check spacing along the path
     pulley_clearance_m: float = 0.5  # the control point stays this far below the lowest virtual pulley
-    stop_decel_mps2: float = 1.0  # end-effector peak deceleration of the stop ramp (lapse, stop, e-stop, fault)
+    stop_decel_mps2: float = 1.0  # end-effector peak deceleration of the stop ramp (lapse, stop, lost truck)
+    quick_stop_decel_mps2: float = 2.0  # ... of the quick ramp (e-stop, fault): as fast as the winches allow
     min_ramp_s: float = 0.2
 
     def __post_init__(self) -> None:
-        for name in ("step_s", "check_spacing_m", "stop_decel_mps2", "min_ramp_s"):
+        for name in ("step_s", "check_spacing_m", "stop_decel_mps2", "quick_stop_decel_mps2", "min_ramp_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise InputError(f"planner {name} must be a finite number > 0, got {value!r}")
@@ -115,6 +116,7 @@ class CablePlan:
     rates_mps: np.ndarray  # (N, n)
     duration_s: float  # at rest at the last waypoint from here on (later samples are the ramp padding)
     ramp_s: float  # stop-ramp duration R to grant with authority
+    quick_ramp_s: float  # the shorter ramp of an e-stop or a fault pull-in (<= ramp_s, within every winch's limits)
     waypoints_m: np.ndarray  # (k, 3) the merged corners, start included
     limits: MotionLimits  # the Cartesian limits actually used (slower than asked if the winches need it)
 
@@ -312,6 +314,18 @@ def _stop_decel(config: PlannerConfig, limits: list[CableLimits]) -> float:
     return min(config.stop_decel_mps2, 0.5 * tightest)
 
 
+def _quick_ramp_s(config: PlannerConfig, peak_speed_mps: float, rates_mps: np.ndarray, cable_accel_mps2: np.ndarray,
+                  max_accel_mps2: np.ndarray, ramp_s: float) -> float:
+    """The shortest ramp that keeps the end-effector within ``quick_stop_decel_mps2`` and, begun at any sample,
+    every cable within its winch's acceleration: |L''| + |L'| 1.5 / R <= max (firmware_host.timescale)."""
+    headroom = max_accel_mps2 - np.abs(cable_accel_mps2)  # >= |L'| 1.5 / ramp_s > 0 after the limit fit
+    needed = np.divide(RAMP_PEAK_SLOWDOWN * np.abs(rates_mps), headroom, out=np.zeros_like(headroom),
+                       where=headroom > 0)
+    decel_s = ramp_duration_s(peak_speed_mps, config.quick_stop_decel_mps2, config.min_ramp_s)
+    quick_s = max(decel_s, float(np.max(needed)))
+    return min(ramp_s, quick_s)
+
+
 def plan_path(
     robot: Robot,
     waypoints_m: object,
@@ -406,6 +420,7 @@ def _fit_to_winches(robot: Robot, waypoints: np.ndarray, start_speed: float, con
         rates_mps=np.vstack([rates, np.zeros((padding, robot.pair_count))]),
         duration_s=duration,
         ramp_s=ramp_s,
+        quick_ramp_s=_quick_ramp_s(config, peak_speed, rates, cable_accel, max_accel, ramp_s),
         waypoints_m=waypoints,
         limits=motion,
     )

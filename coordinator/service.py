@@ -171,7 +171,8 @@ class Coordinator:
                                keyring, self.robot_hash,
                                config=self.config.fleet, clock=clock, on_truck_lost=self._on_truck_lost,
                                on_fault=lambda record: self._stop_for(record.truck, f"fault {record.describe()}",
-                                                                      any_move=self.tether.is_agent(record.truck)))
+                                                                      any_move=self.tether.is_agent(record.truck),
+                                                                      quick=True))
         self.runner = MoveRunner(self.fleet, self.config.motion, clock)
         self.jogs = JogLeases(self.fleet, clock=clock)
         self._replies = p.Outbox(REPLY_SENDER, clock=time.time)
@@ -319,11 +320,11 @@ class Coordinator:
         return problems
 
     # --- supervision ---------------------------------------------------------------------------
-    def _stop_for(self, truck: str, reason: str, *, any_move: bool = False) -> None:
+    def _stop_for(self, truck: str, reason: str, *, any_move: bool = False, quick: bool = False) -> None:
         """Pull authority in at once (from a fleet callback) if the running move involves ``truck``."""
         move = self.runner.active()
         if move is not None and (any_move or truck in move.trucks):
-            self.runner.pull_in(reason)
+            self.runner.pull_in(reason, quick=quick)
 
     def _on_truck_lost(self, truck: str, why: str) -> None:
         self._stop_for(truck, f"truck {truck} lost: {why}")
@@ -355,9 +356,12 @@ class Coordinator:
                     continue
                 state = self.estimator.latest()
                 problems = self._fleet_problems(running=True)
+                faulted = bool(self._faults({view.name: view for view in self.fleet.views()}))
                 if state is None:  # e.g. lengths the model cannot explain: a sensing fault or a slipped cable
                     problems.append(f"position estimate lost: {self.estimator.error}")
-                self.runner.tick(problems, not_before_s=self._unheard_authority_s(move) if problems else None)
+                    faulted = True
+                self.runner.tick(problems, not_before_s=self._unheard_authority_s(move) if problems else None,
+                                 quick=faulted)
                 self.runner.check_arrival(None if state is None else state.position_m)
             except Exception:  # the supervisor must keep running; a failure here is a bug to see in the log
                 log.exception("supervisor cycle failed")
@@ -491,6 +495,7 @@ class Coordinator:
             message=f"move {move.move_id} started: {plan.duration_s:.2f} s to "
                     f"({', '.join(f'{v:.3f}' for v in targets[-1])}) m, peak {plan.peak_speed_mps:.2f} m/s",
             data={"move_id": move.move_id, "duration_s": plan.duration_s, "ramp_s": plan.ramp_s,
+                  "quick_ramp_s": plan.quick_ramp_s,
                   "start_m": state.position_m.tolist(), "target_m": list(targets[-1]),
                   "peak_speed_mps": plan.peak_speed_mps, "plan_s": plan_s,
                   "limits": {"speed_mps": plan.limits.speed_mps, "accel_mps2": plan.limits.accel_mps2,
@@ -507,7 +512,7 @@ class Coordinator:
         return failed
 
     def _estop(self, reason: str) -> p.OperatorReply:
-        text = self.runner.pull_in(f"e-stop: {reason or 'operator'}")
+        text = self.runner.pull_in(f"e-stop: {reason or 'operator'}", quick=True)
         self.jogs.stop_all()
         failed = self._send_all(p.EStop(reason), self.fleet.truck_names)
         message = f"e-stop latched; {text}"

@@ -9,7 +9,8 @@ movement authority (``Authority``: until T_a, ramp R, in this truck's clock). Th
   ramp of ``timescale.path_time``: every truck applies the same T_a and R to its own part of one path,
   so the end-effector decelerates on that path with no message exchanged;
 - authority is extended only while T_a has not passed (once a ramp starts it is irrevocable, so every
-  truck finishes the same ramp), and may be pulled in (a stop) to any time not in the past;
+  truck finishes the same ramp), and may be pulled in (a stop) to any time not in the past, with the
+  same ramp or a shorter one (the quick ramp of an e-stop or a fault), never a longer one;
 - after the final sample the winch holds the final length; outside the streamed samples ``None`` is
   returned and the executor holds the winch by itself (a local stop: the fault is reported).
 """
@@ -71,14 +72,16 @@ class TrajectoryPlayback:
                     )
                 self._authority_s, self._ramp_s = until_s, ramp_s
                 return
-            if ramp_s != self._ramp_s:
-                raise PlaybackError(f"move {self.move_id}: ramp changed from {self._ramp_s} s to {ramp_s} s")
+            quicker_pull_in = ramp_s < self._ramp_s and until_s <= self._authority_s
+            if ramp_s != self._ramp_s and not quicker_pull_in:
+                raise PlaybackError(f"move {self.move_id}: ramp changed from {self._ramp_s} s to {ramp_s} s "
+                                    "(only a pull-in may shorten it)")
             if now_s >= self._authority_s:
                 return  # the ramp has begun: irrevocable, every truck finishes the same one
-            if until_s >= self._authority_s:
-                self._authority_s = until_s
+            if until_s > self._authority_s:
+                self._authority_s = until_s  # an extension (same ramp)
             else:
-                self._authority_s = max(until_s, now_s)
+                self._authority_s, self._ramp_s = max(until_s, now_s), ramp_s
 
     def stop(self, now_s: float) -> None:
         """End authority now (local stop on the path; the fleet's stop is a pulled-in grant)."""

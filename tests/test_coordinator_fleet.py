@@ -233,12 +233,13 @@ def test_unhomed_snag_jog_estop_and_reset(rig: Rig):
     assert stop.ok and "jog of t1/w1 stopped" in stop.message
     wait_for(lambda: peer.commands(p.Jog)[-1].body.rate_mps == 0.0, 5.0, "the zero-rate jog")
 
-    rig.start_move()
+    move = rig.start_move()
     estop = rig.client.request(p.EStopRequest(reason="drill"))
     assert estop.ok and "e-stop latched" in estop.message
+    assert move.data["quick_ramp_s"] < move.data["ramp_s"]
     for name, peer in rig.peers.items():
         wait_for(lambda peer=peer: peer.commands(p.EStop), 5.0, f"EStop on {name}")
-        assert pulled_in(peer) is not None
+        assert pulled_in(peer, move.move_id).ramp_s == move.data["quick_ramp_s"]  # the quick ramp, on every truck
     refused = rig.client.request(p.MoveRequest(target_m=(0.0, 0.0, 3.0)))
     assert not refused.ok and "e-stop latched" in refused.message
     wait_for(lambda: rig.status()["move"]["state"] == "stopped", 10.0, "the move to stop")

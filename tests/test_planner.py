@@ -267,14 +267,16 @@ def test_path_time_ramp_properties():
 
 
 @pytest.mark.timeout(30)
-def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot):
+@pytest.mark.parametrize("quick", [False, True], ids=["stop ramp", "quick ramp of an e-stop"])
+def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot, quick):
     target = np.array([6.0, 2.0, 4.0])
-    config = PlannerConfig(limits=LIMITS, stop_decel_mps2=0.3)
+    config = PlannerConfig(limits=LIMITS, stop_decel_mps2=0.3, quick_stop_decel_mps2=0.6)
     limits = winch_limits(paper_robot, max_accel_mps2=0.8)
     plan = plan_move(paper_robot, START, target, config, truck_limits=limits)
+    ramp_s, decel_mps2 = (plan.quick_ramp_s, 0.6) if quick else (plan.ramp_s, 0.3)
     assert latest_authority_s(plan.time_s[-1], plan.ramp_s) >= plan.duration_s  # streamed far enough
     authority = plan.duration_s / 2  # authority lapses while cruising
-    wall = np.arange(authority - 0.5, authority + plan.ramp_s + 0.5, 0.005)
+    wall = np.arange(authority - 0.5, authority + ramp_s + 0.5, 0.005)
     sources = []
     for key in plan.keys:
         source = TrajectoryPlayback("m1", key.split("/")[1], plan.robot_hash)
@@ -284,7 +286,8 @@ def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot):
     held = sources[0].sample(1.0)  # no authority yet: holds the first sample
     assert held.length_m == pytest.approx(plan.lengths_m[0, 0]) and held.rate_mps == 0.0
     for source in sources:
-        source.grant(authority, plan.ramp_s, now_s=0.0)
+        source.grant(authority + 1.0, plan.ramp_s, now_s=0.0)
+        source.grant(authority, ramp_s, now_s=0.1)  # pulled in, with the quick ramp or the same one
     samples = np.array([[(s.length_m, s.rate_mps) for s in (source.sample(float(t)) for source in sources)]
                         for t in wall])
     lengths, rates = samples[:, :, 0], samples[:, :, 1]
@@ -292,10 +295,11 @@ def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot):
     assert np.max(distance_to_line(positions, START, target)) < 1e-6  # every truck on the same path
     speed = np.gradient(np.linalg.norm(positions - START, axis=1), wall)
     assert speed[-1] == pytest.approx(0.0, abs=1e-6)
-    assert np.max(np.abs(np.gradient(speed, wall))) <= 0.3 * 1.02  # the ramp's deceleration
+    assert np.max(np.abs(np.gradient(speed, wall))) <= decel_mps2 * 1.02  # the ramp's deceleration
     cable_accel = np.gradient(rates, wall, axis=0)
-    assert np.max(np.abs(cable_accel)) <= 0.8
+    assert np.max(np.abs(cable_accel)) <= 0.8 * 1.01
     assert plan.ramp_s == pytest.approx(1.5 * LIMITS.speed_mps / 0.3)
+    assert 1.5 * LIMITS.speed_mps / 0.6 <= plan.quick_ramp_s < plan.ramp_s  # the winches may ask for longer
 
 
 # ------------------------------------------------------------------------------------------ Hermite

@@ -83,6 +83,26 @@ def test_pull_in_to_the_past_is_clamped_to_now():
     assert playback.authority_until_s == 101.5
 
 
+def test_a_pull_in_may_shorten_the_ramp_and_nothing_else_may():
+    playback, _ = _playback(100.0, 30.0, 2.0)
+    playback.grant(until_s=101.0, ramp_s=0.6, now_s=99.9)
+    with pytest.raises(PlaybackError, match="only a pull-in may shorten it"):
+        playback.grant(until_s=101.5, ramp_s=0.3, now_s=100.2)  # an extension keeps its ramp
+    with pytest.raises(PlaybackError, match="ramp changed"):
+        playback.grant(until_s=100.5, ramp_s=0.9, now_s=100.2)  # no pull-in lengthens it
+    playback.grant(until_s=100.5, ramp_s=0.3, now_s=100.2)  # the quick ramp of an e-stop
+    assert playback.authority_until_s == 100.5
+    assert not playback.finished(100.79) and playback.finished(100.81)  # at rest after T_a + 0.3 s
+    quick_rest = playback.sample(101.0).length_m
+    slow, _ = _playback(100.0, 30.0, 2.0)
+    slow.grant(until_s=100.5, ramp_s=0.6, now_s=99.9)
+    assert abs(quick_rest - 30.0) < abs(slow.sample(102.0).length_m - 30.0)  # stopped sooner on the same path
+    late, _ = _playback(100.0, 30.0, 2.0)
+    late.grant(until_s=100.5, ramp_s=0.6, now_s=99.9)
+    late.grant(until_s=100.5, ramp_s=0.3, now_s=100.6)  # the slow ramp already began: irrevocable
+    assert not late.finished(100.9) and late.finished(101.11)
+
+
 def test_refusals():
     playback, _ = _playback(100.0, 30.0, 2.0)
     with pytest.raises(PlaybackError, match="after the start"):
