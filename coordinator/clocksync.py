@@ -16,7 +16,10 @@ truck's clock stepped or left the model: the older exchanges are dropped (``rest
 estimate restarts from the latest ones that agree. To give the offset at time t, each exchange's interval
 is carried to t with every slope the drift range allows and the intervals are intersected
 (Marzullo-style: the lowest-delay recent exchanges set the width); the estimate is the midpoint of the
-intersection and ``uncertainty_s`` its half-width, which contains the true offset whenever the model holds.
+intersection and ``uncertainty_s`` its half-width, which contains the true offset whenever the model holds
+(slightly wider than the exact feasible set: the drift and the offset are bounded one after the other).
+A time daemon slewing either computer's monotonic clock (chrony, ntpd: up to 500 ppm) breaks the model;
+it reads as a clock step.
 The drift reported (used to map times a little ahead) is the least-squares slope of the lowest-delay
 exchanges once they span ``MIN_DRIFT_SPAN_S`` (0 before), clamped into the feasible range.
 
