@@ -4,7 +4,8 @@
 canopen network (plus black box), one ``DriveLink`` and ``WinchExecutor`` per winch, one SDO worker and
 one ``ControlLoop``. ``start()`` boots every drive, restores persisted homing and starts the cycle;
 ``executors[name]`` is the per-winch API (enable, jog, home, set_source, status); ``close()`` brakes,
-disables and releases the bus. ``main`` is the ``rdcr-agent`` command.
+disables and releases the bus, and raises ``BusLost`` when the bus was gone (no waiting on dead drives).
+``main`` is the ``rdcr-agent`` command.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
 
 import can
 
@@ -27,7 +29,7 @@ from firmware_host.clock import Clock
 from firmware_host.config import TruckConfig, TruckConfigError, load_truck_config
 from firmware_host.control_loop import ControlLoop, ErrorFrameListener, enter_realtime
 from firmware_host.drive import CanNetwork, DriveError, DriveLink
-from firmware_host.executor import MotionRefused, WinchExecutor, WinchStatus
+from firmware_host.executor import Mode, MotionRefused, WinchExecutor, WinchStatus
 from firmware_host.keys import KeyFileError
 from firmware_host.sdnotify import ServiceNotifier
 from firmware_host.state import HomingStore
@@ -37,6 +39,33 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CONFIG = "/etc/rdcr/truck.toml"
 DEFAULT_KEYS = "/etc/rdcr/site-keys.toml"
+EXIT_BUS_LOST = 4
+
+
+class BusLost(RuntimeError):
+    """The truck's CAN bus failed (adapter gone, pty closed, interface down); the message says what the host
+    could not do about its drives."""
+
+
+def _describe(error: BaseException) -> str:
+    """python-can's message plus its cause (the OS or serial error that says what actually failed)."""
+    return f"{error}: {error.__cause__}" if error.__cause__ is not None else str(error)
+
+
+class _ReceptionWatch(can.Listener):
+    """Hears the notifier's read failure: reception has ended for good (a device that vanished fails every
+    read at once). Reports it, then ends the notifier thread quietly: python-can would print a traceback,
+    or, with the error handled, retry the dead device in a busy loop. (``threading`` ignores SystemExit.)"""
+
+    def __init__(self, on_lost: Callable[[BaseException], None]) -> None:
+        self.on_lost = on_lost
+
+    def on_message_received(self, msg: can.Message) -> None:
+        pass
+
+    def on_error(self, exc: Exception) -> None:
+        self.on_lost(exc)
+        raise SystemExit
 
 
 class TruckAgent:
@@ -61,6 +90,8 @@ class TruckAgent:
                                 config.host_node_id, config.host_heartbeat_period_s,
                                 realtime_priority=config.realtime_priority)
         self.network.listeners.append(ErrorFrameListener(self.loop))
+        self.network.listeners.append(_ReceptionWatch(self._reception_lost))
+        self.bus_lost: str | None = None  # why the bus is known gone, once it is
         if self.blackbox is not None:
             self.network.listeners.append(self.blackbox)
         self._connect()
@@ -79,6 +110,15 @@ class TruckAgent:
         finally:
             if restore is not None:
                 os.sched_setscheduler(0, *restore)
+
+    def _describe_bus(self) -> str:
+        return f"{self.config.bus.interface} {self.config.bus.channel}"
+
+    def _reception_lost(self, error: BaseException) -> None:
+        """Notifier thread: the bus is gone; every winch trips (the drives fault on the host's silence)."""
+        self.bus_lost = _describe(error)
+        log.error("truck %s: CAN bus lost (%s: %s)", self.config.truck_id, self._describe_bus(), self.bus_lost)
+        self.loop.trip_all("bus_error", f"CAN reception failed: {self.bus_lost}")
 
     def start(self, boot_timeout_s: float = 2.0) -> None:
         """Boot and configure every drive, restore homing, start the cycle. Raises DriveError."""
@@ -104,21 +144,39 @@ class TruckAgent:
         return [executor.status() for executor in self.executors.values()]
 
     def close(self, disable: bool = True) -> None:
-        """Brake and disable every winch (unless ``disable`` is False), stop the cycle, release the bus."""
+        """Brake and disable every winch (unless ``disable`` is False), stop the cycle, release the bus.
+        Winches are not waited for once the bus is known gone; then (or when releasing the bus fails)
+        ``BusLost`` is raised after everything is released, naming the bus and the winches left enabled."""
         if self._closed:
             return
         self._closed = True
+        not_disabled: list[str] = []
         try:
             if disable and self.loop.running:
-                for executor in self.executors.values():
+                for name, executor in self.executors.items():
+                    if self.bus_lost is not None:  # nothing to wait for: no command or feedback gets through
+                        if executor.mode is not Mode.OFF:
+                            not_disabled.append(name)
+                        continue
                     try:
                         executor.disable()
                     except DriveError as error:
+                        not_disabled.append(name)
                         log.error("%s", error)
         finally:
             self.loop.stop()
             self.sdo_worker.shutdown(wait=True, cancel_futures=True)
-            self.network.disconnect()  # stops the notifier and its listeners (black box too), shuts the bus
+            try:
+                self.network.disconnect()  # stops the notifier and its listeners (black box too), shuts the bus
+            except can.CanError as error:  # re-raised reception failure, or the adapter refusing its close
+                self.bus_lost = self.bus_lost or _describe(error)
+        if self.bus_lost is not None:
+            message = (f"truck {self.config.truck_id}: CAN bus gone at shutdown "
+                       f"({self._describe_bus()}: {self.bus_lost})")
+            if not_disabled:
+                message += (f"; drives not disabled by the host ({', '.join(not_disabled)}): they protect "
+                            "themselves by their heartbeat consumer")
+            raise BusLost(message)
 
 
 def status_json(agent: TruckAgent) -> str:
@@ -137,7 +195,12 @@ def status_line(agent: TruckAgent) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``rdcr-agent --config TRUCK.toml``: enable, hold and report the truck's winches on stdout."""
+    """``rdcr-agent --config TRUCK.toml``: enable, hold and report the truck's winches on stdout.
+
+    Exit codes: 0 stopped (SIGTERM, --duration), drives braked and disabled; 2 bad truck file, key file or
+    Zenoh setting, or bus unavailable at start; 3 a drive failed at start; 4 (EXIT_BUS_LOST) the CAN bus was
+    gone at shutdown, drives possibly left to their heartbeat consumer. Errors are one line on stderr.
+    """
     parser = argparse.ArgumentParser(prog="rdcr-agent", description=main.__doc__)
     parser.add_argument("--config", default=os.environ.get("RDCR_TRUCK_CONFIG", DEFAULT_CONFIG),
                         help=f"truck file (TOML; default $RDCR_TRUCK_CONFIG or {DEFAULT_CONFIG})")
@@ -209,7 +272,11 @@ def main(argv: list[str] | None = None) -> None:
         if link is not None:
             link.stop_motion()
             link.close()
-        agent.close()
+        try:
+            agent.close()
+        except BusLost as error:
+            print(f"rdcr-agent: error: {error}", file=sys.stderr)
+            code = EXIT_BUS_LOST
         notifier.close()
         if world is not None:
             world.stop()

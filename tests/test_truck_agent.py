@@ -3,15 +3,18 @@ its persistence across agent restarts, jog with its dead-man lease, brake before
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import can
 import pytest
-from truck_helpers import CosineMove, hil_truck, make_config, wait_for
+from truck_helpers import ROOT, CosineMove, WorldProcess, hil_truck, make_config, wait_for, write_truck_file
 
 from firmware_host import cia402 as od
-from firmware_host.agent import TruckAgent
+from firmware_host.agent import EXIT_BUS_LOST, TruckAgent
 from firmware_host.executor import MotionRefused
 from hil.world import World
 
@@ -186,3 +189,46 @@ def test_black_box_records_the_session_rotated(tmp_path: Path) -> None:
     files = list((tmp_path / "blackbox").glob("t1-*.blf"))
     ids = {msg.arbitration_id for path in files for msg in can.BLFReader(str(path))}
     assert {0x000, 0x080, 0x181, 0x201, 0x601, 0x581, 0x701, 0x77F} <= ids
+
+
+@pytest.mark.timeout(60)
+def test_sigterm_after_the_bus_is_gone_exits_at_once_with_one_clear_error(tmp_path: Path) -> None:
+    """The slcan adapter's other end (the HIL world) dies first: the agent trips, and on SIGTERM it neither
+    waits out the disable timeout nor prints a traceback, but names the bus in one line and exits 4."""
+    world = WorldProcess([write_truck_file(tmp_path, "slcan", "/dev/null", "world.toml")])
+    agent = None
+    out_path, err_path = tmp_path / "agent.out", tmp_path / "agent.err"
+    try:
+        channel = world.buses["t1"]["channel"]
+        truck_file = write_truck_file(tmp_path, "slcan", channel, "agent.toml")
+        with out_path.open("w") as out, err_path.open("w") as err:  # files: a full pipe would stall the agent
+            agent = subprocess.Popen([sys.executable, "-m", "firmware_host.agent", "--config", str(truck_file),
+                                      "--report-period", "0.1"], cwd=ROOT, stdout=out, stderr=err)
+
+        def holding() -> bool:
+            assert agent.poll() is None, f"agent exited with {agent.returncode}: {err_path.read_text()[-2000:]}"
+            return '"mode": "running"' in out_path.read_text()
+
+        wait_for(holding, 30.0, "the agent enabled and holding")
+        world.process.kill()  # the pty's leader side closes with it
+        world.process.wait(timeout=5)
+        wait_for(lambda: '"guard": "bus_error"' in out_path.read_text(), 5.0, "a status showing the bus trip")
+        signalled_s = time.monotonic()
+        agent.send_signal(signal.SIGTERM)
+        code = agent.wait(timeout=10)
+        took_s = time.monotonic() - signalled_s
+    finally:
+        if agent is not None and agent.poll() is None:
+            agent.kill()
+            agent.wait(timeout=5)
+        world.close()
+    errors = err_path.read_text()
+    assert code == EXIT_BUS_LOST, errors[-3000:]
+    assert "Traceback" not in errors, errors[-3000:]
+    assert took_s < 2.0  # the disable timeout alone is 3 s
+    lines = [line for line in errors.splitlines() if line.startswith("rdcr-agent: error:")]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"rdcr-agent: error: truck t1: CAN bus gone at shutdown (slcan {channel}: "
+                               "Could not read from serial device: ")
+    assert lines[0].endswith("drives not disabled by the host (w1): they protect themselves by their heartbeat "
+                             "consumer")
