@@ -35,7 +35,7 @@ from firmware_host.zenoh_session import undeclare_all
 log = logging.getLogger(__name__)
 
 DEFAULT_STALE_PERIODS = 3.0
-ESTIMATE_REUSE_S = 0.05  # a clock estimate (offset, drift) is reused this long: each one is a line fit
+ESTIMATE_REUSE_S = 0.05  # a clock estimate (offset, drift, bound) is reused this long
 DEFAULT_TELEMETRY_MAX_AGE_S = 0.4  # 10 periods of the agents' 25 Hz telemetry
 SENDER = "coordinator"
 

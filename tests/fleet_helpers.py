@@ -55,9 +55,9 @@ ON_PATH_M = 0.05
 # winch plays meanwhile, bounded by the horizon; a truck that did not stop at all goes far beyond.
 LOST_TRUCK_PATH_M = 0.3
 REST_SPEED_MPS = 0.002
-# The coordinator's clock bound to start a move in these tests: the field's 1 ms is exceeded for tens of
-# seconds at a time when other test runs load this 2-core machine (the benchmark measures the real error).
-CLOCK_BOUND_MS = 3.0
+# The coordinator's clock bound to start a move in these tests: the field's 1 ms (the interval bound of
+# coordinator.clocksync stays near 0.3 ms even on a loaded 2-core machine).
+CLOCK_BOUND_MS = 1.0
 
 
 @dataclass

@@ -42,7 +42,7 @@ SPEED_MPS = 0.3
 ROBOT_MASS_KG = 50.0
 ROBOT = load_robot(ROBOT_FILE)
 HEARTBEAT_ALLOWANCE_S = 1.5
-CLOCK_BOUND_S = 5e-3  # moves are not the subject here: a loaded machine's clock sync must not hold the tests up
+CLOCK_BOUND_S = 1e-3  # the field's bound
 
 
 def _tolerant_copies(folder: Path) -> list[Path]:

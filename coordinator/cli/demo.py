@@ -39,7 +39,6 @@ SCAN_AREA_M = np.array([[-4.0, -3.0], [4.0, -3.0], [4.0, 3.0], [-4.0, 3.0]])
 SCAN_HEIGHT_M = 2.0
 SCAN_SPACING_M = 3.0
 START_ATTEMPTS = 3
-HIL_CLOCK_BOUND_MS = 3.0
 
 
 @dataclass(frozen=True)
@@ -82,10 +81,7 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
     fleet = HilFleet(robot_path, [EXAMPLES / f"truck-{t}.toml" for t in ("t1", "t2", "t3")],
                      EXAMPLES / "site-paper.toml", workdir, START_M,
                      clock_offsets_s={"t1": 0.0, "t2": 0.037, "t3": -0.021},
-                     clock_drifts_ppm={"t1": 0.0, "t2": 40.0, "t3": -25.0},
-                     # Every process of the fleet shares this machine: the clock-sync error bound (not the
-                     # error itself, about 0.2 ms here) often exceeds the field's 1 ms; allow 3 ms.
-                     max_clock_uncertainty_ms=HIL_CLOCK_BOUND_MS)
+                     clock_drifts_ppm={"t1": 0.0, "t2": 40.0, "t3": -25.0})  # the field's 1 ms clock bound
     last_shown = [0.0]
 
     def live(status: dict[str, Any]) -> None:
