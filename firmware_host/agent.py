@@ -136,9 +136,12 @@ class TruckAgent:
                            f"known: {', '.join(self.executors)}") from None
 
     def healthy(self, max_stall_s: float = 0.5) -> bool:
-        """True while the control cycle runs and its last cycle is at most ``max_stall_s`` old."""
+        """True while the bus works and the control cycle runs, its last cycle at most ``max_stall_s`` old.
+        A lost bus withholds systemd's watchdog ping: the service restarts and reopens the bus (a USB-CAN
+        adapter plugged back in) or fails to start (exit 2, retried by systemd) until it can."""
         last_s = self.loop.last_cycle_s
-        return self.loop.running and last_s is not None and self.clock.now() - last_s <= max_stall_s
+        return (self.bus_lost is None and self.loop.running and last_s is not None
+                and self.clock.now() - last_s <= max_stall_s)
 
     def status(self) -> list[WinchStatus]:
         return [executor.status() for executor in self.executors.values()]

@@ -105,6 +105,7 @@ class WinchExecutor:
         self._homing_phase = "configuring"
         self._homing_success = False
         self._unhomed_anchor_m: float | None = None
+        self._brake_retries = 0  # unconfirmed brake engagements in a row (logged at 1, 2, 4, 8, ...)
         lim = self.winch.limits
         self._ramp_limits = RampLimits(lim.max_speed_mps, lim.max_accel_mps2, lim.max_jerk_mps3)
 
@@ -521,12 +522,15 @@ class WinchExecutor:
             self._job = self._sdo.submit(self.link.set_brake, True)
         finished = self._job_finished(t_s, self.winch.brake.engage_s)
         if finished is True:
-            self._brake_engaged = True
+            self._brake_engaged, self._brake_retries = True, 0
             self._source, self._commanded = None, None
             self._set_mode(Mode.OFF)
             return od.CW_DISABLE_VOLTAGE, hold
         if finished is False:  # never remove torque without a confirmed brake: keep holding, retry
-            log.error("winch %s: brake not confirmed; holding with torque and retrying", self.winch.name)
+            self._brake_retries += 1
+            if self._brake_retries & (self._brake_retries - 1) == 0:  # a dead bus fails every retry: log fewer
+                log.error("winch %s: brake not confirmed (%d attempts); holding with torque and retrying",
+                          self.winch.name, self._brake_retries)
         if state is State.QUICK_STOP_ACTIVE:
             return od.CW_QUICK_STOP, hold
         return od.CW_ENABLE_OPERATION, hold

@@ -3,7 +3,9 @@ its persistence across agent restarts, jog with its dead-man lease, brake before
 
 from __future__ import annotations
 
+import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -193,17 +195,22 @@ def test_black_box_records_the_session_rotated(tmp_path: Path) -> None:
 
 @pytest.mark.timeout(60)
 def test_sigterm_after_the_bus_is_gone_exits_at_once_with_one_clear_error(tmp_path: Path) -> None:
-    """The slcan adapter's other end (the HIL world) dies first: the agent trips, and on SIGTERM it neither
-    waits out the disable timeout nor prints a traceback, but names the bus in one line and exits 4."""
+    """The slcan adapter's other end (the HIL world) dies first: the agent trips and withholds systemd's
+    watchdog ping (a restart reopens the bus), and on SIGTERM it neither waits out the disable timeout nor
+    prints a traceback, but names the bus in one line and exits 4."""
     world = WorldProcess([write_truck_file(tmp_path, "slcan", "/dev/null", "world.toml")])
     agent = None
     out_path, err_path = tmp_path / "agent.out", tmp_path / "agent.err"
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)  # systemd's side, never read: pings just queue
+    notify.bind(str(tmp_path / "notify.sock"))
     try:
         channel = world.buses["t1"]["channel"]
         truck_file = write_truck_file(tmp_path, "slcan", channel, "agent.toml")
         with out_path.open("w") as out, err_path.open("w") as err:  # files: a full pipe would stall the agent
             agent = subprocess.Popen([sys.executable, "-m", "firmware_host.agent", "--config", str(truck_file),
-                                      "--report-period", "0.1"], cwd=ROOT, stdout=out, stderr=err)
+                                      "--report-period", "0.1"], cwd=ROOT, stdout=out, stderr=err,
+                                     env={**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
+                                          "WATCHDOG_USEC": "400000"})
 
         def holding() -> bool:
             assert agent.poll() is None, f"agent exited with {agent.returncode}: {err_path.read_text()[-2000:]}"
@@ -213,6 +220,7 @@ def test_sigterm_after_the_bus_is_gone_exits_at_once_with_one_clear_error(tmp_pa
         world.process.kill()  # the pty's leader side closes with it
         world.process.wait(timeout=5)
         wait_for(lambda: '"guard": "bus_error"' in out_path.read_text(), 5.0, "a status showing the bus trip")
+        wait_for(lambda: "withholding the systemd watchdog ping" in err_path.read_text(), 5.0, "no more pings")
         signalled_s = time.monotonic()
         agent.send_signal(signal.SIGTERM)
         code = agent.wait(timeout=10)
@@ -222,6 +230,7 @@ def test_sigterm_after_the_bus_is_gone_exits_at_once_with_one_clear_error(tmp_pa
             agent.kill()
             agent.wait(timeout=5)
         world.close()
+        notify.close()
     errors = err_path.read_text()
     assert code == EXIT_BUS_LOST, errors[-3000:]
     assert "Traceback" not in errors, errors[-3000:]
