@@ -11,6 +11,7 @@ on the real robot. Per-cable tensions split each pair's force with the moment ba
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,8 @@ _REGULARISATION_NPM = 1.0
 _MAX_STEP_M = 1.0
 _NEWTON_ITERATIONS = 50
 _TOLERANCE_M = 1e-9
+_EYE = np.eye(3)
+_MAX_PREDICTED_CHANGE_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -49,23 +52,34 @@ class CablePlant:
         self._weight_n = robot.platform.mass_kg * GRAVITY_MPS2
         self.payload_n = 0.0  # a downward load on the control point beside the weight (the tether's tension)
         self._position_m: np.ndarray | None = None
+        self._lengths_m: np.ndarray | None = None  # of the last settled state ...
+        self._taut_pairs: np.ndarray = np.zeros(0, dtype=int)  # ... its taut pairs ...
+        self._taut_units: np.ndarray = np.zeros((0, 3))  # ... and their directions (pulley to platform)
 
     def _energy_gradient(self, point: np.ndarray, lengths_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        offsets = point[None, :] - self._pulleys_m  # (n, 3), pointing from pulley to platform
-        distances = np.linalg.norm(offsets, axis=1)
+        offsets = point - self._pulleys_m  # (n, 3), pointing from pulley to platform
+        distances = np.sqrt(np.einsum("ij,ij->i", offsets, offsets))
         stretch = np.maximum(distances - lengths_m, 0.0)
         units = offsets / distances[:, None]
-        gradient = self.stiffness_npm * (stretch[:, None] * units).sum(axis=0)
+        gradient = self.stiffness_npm * (stretch @ units)
         gradient[2] += self._weight_n + self.payload_n
-        hessian = np.zeros((3, 3))
-        for k in np.flatnonzero(stretch > 0):
-            outer = np.outer(units[k], units[k])
-            hessian += self.stiffness_npm * (outer + stretch[k] / distances[k] * (np.eye(3) - outer))
+        # Hessian of the taut springs: k (u u^T (1 - s/d) + s/d I) summed over the pairs (slack ones are 0).
+        ratio = stretch / distances
+        taut = (stretch > 0.0).astype(float)
+        hessian = self.stiffness_npm * ((units * (taut - ratio)[:, None]).T @ units + float(ratio.sum()) * _EYE)
         return gradient, hessian
 
     def _initial_guess(self, lengths_m: np.ndarray) -> np.ndarray:
-        if self._position_m is not None:
-            return self._position_m
+        if self._position_m is not None and self._lengths_m is not None:
+            # Warm start moved to first order: each taut pair's distance changes by its length change (a
+            # step that left a pair slack at the old pose would make Newton wander on the others). Not
+            # for jumps (a stall, a fault) where the pairs that stay taut are anyone's guess.
+            change_m = lengths_m[self._taut_pairs] - self._lengths_m[self._taut_pairs]
+            if len(self._taut_pairs) < 3 or float(np.max(np.abs(change_m))) > _MAX_PREDICTED_CHANGE_M:
+                return self._position_m
+            if len(self._taut_pairs) == 3:
+                return self._position_m + np.linalg.solve(self._taut_units, change_m)
+            return self._position_m + np.linalg.lstsq(self._taut_units, change_m, rcond=None)[0]
         try:
             return forward_kinematics(self.robot, lengths_m, tolerance_m=np.inf).position_m[0]
         except ForwardKinematicsError:  # non-positive lengths: start below the pulleys' centroid
@@ -78,17 +92,21 @@ class CablePlant:
         point = np.array(self._initial_guess(lengths), dtype=float)
         for _ in range(_NEWTON_ITERATIONS):
             gradient, hessian = self._energy_gradient(point, lengths)
-            step = np.linalg.solve(hessian + _REGULARISATION_NPM * np.eye(3), gradient)
-            norm = float(np.linalg.norm(step))
+            step = np.linalg.solve(hessian + _REGULARISATION_NPM * _EYE, gradient)
+            norm = math.sqrt(float(step @ step))
             if norm > _MAX_STEP_M:
                 step *= _MAX_STEP_M / norm
             point = point - step
             if norm < _TOLERANCE_M:
                 break
-        self._position_m = point
-        distances = np.linalg.norm(point[None, :] - self._pulleys_m, axis=1)
+        offsets = point - self._pulleys_m
+        distances = np.sqrt(np.einsum("ij,ij->i", offsets, offsets))
         pair_tension = self.stiffness_npm * np.maximum(distances - lengths, 0.0)
-        return PlantState(point.copy(), pair_tension, pair_tension <= 0.0)
+        slack = pair_tension <= 0.0
+        self._position_m, self._lengths_m = point, lengths.copy()
+        self._taut_pairs = np.flatnonzero(~slack)
+        self._taut_units = offsets[self._taut_pairs] / distances[self._taut_pairs, None]
+        return PlantState(point.copy(), pair_tension, slack)
 
     def cable_tensions_n(self, state: PlantState) -> np.ndarray:
         """Per-cable tensions (n, 2) at a settled state, from the moment balance of statics."""
