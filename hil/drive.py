@@ -3,7 +3,9 @@
 ``EmulatedDrive`` is the drive: NMT (boot-up, heartbeat producer and consumer), an SDO server
 (expedited and segmented) over an object dictionary read from the shipped EDS file, PDOs mapped over
 SDO, TPDOs sent on SYNC, the CiA 402 power state machine, cyclic synchronous position with a motor
-model (speed and acceleration limits, following-error fault), homing (methods 35/37 and 17), quick
+model (speed and acceleration limits, following-error fault; the shaft moves linearly from one SYNC's
+target to the next over the interpolation period 0x60C2, so it lags the targets by one period and is
+never a staircase), homing (methods 35/37 and 17), quick
 stop, a holding brake on 0x60FE:01 and EMCY on every fault. Positions are encoder counts, torque is
 per mille of the rated torque (0x6076): the drive knows nothing of cables. The torque it reports is
 the load torque that a plant or a test sets with ``set_load_torque``.
@@ -105,6 +107,7 @@ class EmulatedDrive:
         self.homed = False  # homed since power-on: software limits apply
         self._fe_since_s: float | None = None
         self._demand_counts = self.position_counts
+        self._moved_s = self._segment_end_s = now_s  # CSP interpolation: shaft moved up to, segment ends at
         self._boot(now_s)
 
     def _reset_values(self, selected: Callable[[int], bool]) -> None:
@@ -354,6 +357,7 @@ class EmulatedDrive:
         cob = msg.arbitration_id
         data = bytes(msg.data)
         with self._lock:
+            self._advance(now_s)
             if cob == 0x000 and len(data) >= 2 and data[1] in (0, self.node_id):
                 self._nmt_command(data[0], now_s)
             elif self.nmt_state == NMT_STOPPED:
@@ -492,13 +496,23 @@ class EmulatedDrive:
     def tick(self, now_s: float) -> None:
         """Advance time: heartbeat, consumer timeout, motion outside CSP (homing, stops, load drop)."""
         with self._lock:
+            self._advance(now_s)
             dt = min(max(now_s - self._last_tick_s, 0.0), 0.05)
             self._last_tick_s = now_s
             self._heartbeat(now_s)
-            csp_active = self._state is State.OPERATION_ENABLED and \
-                int(self._values[(od.MODES_DISPLAY, 0)]) == od.MODE_CSP
-            if not csp_active and dt > 0.0:
+            if not self._csp_active() and dt > 0.0:
                 self._free_motion(dt)
+
+    @property
+    def moving_freely(self) -> bool:
+        """The shaft may move outside CSP (homing, a stop ramp, a load on a released brake): it needs fine ticks."""
+        with self._lock:
+            s = self._state
+            if s in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
+                return True
+            if s is State.OPERATION_ENABLED:
+                return self._homing is not None and not self._homing.done
+            return self.load_torque_permille != 0 and not self.brake_engaged
 
     def _heartbeat(self, now_s: float) -> None:
         period_ms = int(self._values[(od.PRODUCER_HEARTBEAT, 0)])
@@ -547,7 +561,35 @@ class EmulatedDrive:
             self.velocity_counts_s = 0.0
         self._demand_counts = self.position_counts
 
+    def _csp_active(self) -> bool:
+        return self._state is State.OPERATION_ENABLED and int(self._values[(od.MODES_DISPLAY, 0)]) == od.MODE_CSP
+
+    def _advance(self, now_s: float) -> None:
+        """Move the shaft along the current interpolation segment up to ``now_s`` (it holds at its end)."""
+        if now_s <= self._moved_s:
+            return
+        until_s = min(now_s, self._segment_end_s)
+        if until_s > self._moved_s and self._csp_active():
+            self.motor_counts += self.velocity_counts_s * (until_s - self._moved_s)
+        self._moved_s = now_s
+
+    def shaft_counts(self, now_s: float) -> float:
+        """The true shaft position (``motor_counts``) at ``now_s``, part way along an interpolation segment."""
+        with self._lock:
+            until_s = min(now_s, self._segment_end_s)
+            if until_s <= self._moved_s or not self._csp_active():
+                return self.motor_counts
+            return self.motor_counts + self.velocity_counts_s * (until_s - self._moved_s)
+
     def _csp_step(self, dt: float, now_s: float) -> None:
+        # The drive's interpolation is paced by SYNC: an early SYNC (or a backlog of frames handled at once)
+        # first completes the previous segment, then the shaft heads for the new target over ``dt``.
+        if self._segment_end_s > self._moved_s:
+            self.motor_counts += self.velocity_counts_s * (self._segment_end_s - self._moved_s)
+        self._moved_s = self._segment_end_s = now_s
+        self._check_following_error(now_s)
+        if not self._csp_active():  # faulted
+            return
         if self.brake_engaged or self.jammed:
             self.velocity_counts_s = 0.0
         else:
@@ -562,9 +604,11 @@ class EmulatedDrive:
             amax = self.params.max_accel_counts_s2
             wanted = (self._demand_counts - self.position_counts) / dt
             v = min(max(wanted, self.velocity_counts_s - amax * dt), self.velocity_counts_s + amax * dt)
-            v = min(max(v, -vmax), vmax)
-            self.velocity_counts_s = v
-            self.motor_counts += v * dt
+            self.velocity_counts_s = min(max(v, -vmax), vmax)
+            self._segment_end_s = now_s + dt
+
+    def _check_following_error(self, now_s: float) -> None:
+        """At a SYNC: fault when the shaft has been farther than the window from the demand for the timeout."""
         error = abs(self._demand_counts - self.position_counts)
         if error > int(self._values[(od.FOLLOWING_ERROR_WINDOW, 0)]):
             if self._fe_since_s is None:
@@ -645,7 +689,8 @@ class _SdoAbort(Exception):
 class DriveHost:
     """Runs emulated drives on one python-can bus in a background thread."""
 
-    TICK_S = 0.0005
+    TICK_S = 0.0005  # while a drive moves outside CSP or frames wait to be delayed
+    IDLE_TICK_S = 0.005  # otherwise (heartbeats and their timeouts are 50 ms and more)
 
     def __init__(self, bus: can.BusABC, faults: FrameFaults | None = None) -> None:
         self.bus = bus
@@ -676,10 +721,15 @@ class DriveHost:
         self._thread.start()
         return self
 
+    def _tick_s(self) -> float:
+        fine = self.faults.delay_s > 0.0 or any(drive.moving_freely for drive in self.drives.values())
+        return self.TICK_S if fine else self.IDLE_TICK_S
+
     def _run(self) -> None:
+        next_tick_s = time.monotonic()
         while not self._stop.is_set():
             try:
-                msg = self.bus.recv(timeout=self.TICK_S)
+                msg = self.bus.recv(timeout=max(0.0, next_tick_s - time.monotonic()))
             except can.CanError as error:
                 log.debug("drive host recv failed: %s", error)
                 time.sleep(self.TICK_S)
@@ -688,10 +738,14 @@ class DriveHost:
             if msg is not None and not self.faults.deaf:
                 for drive in list(self.drives.values()):
                     drive.on_frame(msg, now_s)
+                next_tick_s = min(next_tick_s, now_s + self._tick_s())  # a frame may have started a free motion
             for frame in self.faults.due(now_s):
                 self.bus.send(frame)
+            if msg is not None and now_s < next_tick_s:
+                continue
             for drive in list(self.drives.values()):
                 drive.tick(now_s)
+            next_tick_s = now_s + self._tick_s()
 
     def stop(self) -> None:
         """Stop the thread and shut the bus down."""

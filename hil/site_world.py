@@ -69,23 +69,22 @@ class SiteWorld:
         self._thread = threading.Thread(target=self._run, name="hil-plant", daemon=True)
         self._thread.start()
 
-    def lengths_m(self) -> np.ndarray:
-        """The pairs' physical free lengths from the drives' shaft positions."""
-        return np.array([model.length_m(drive.motor_counts) for drive, model in self._pairs])
-
     def step(self) -> PlantState:
-        """One plant step: settle on the current lengths and load every drive with its pair's tension."""
-        lengths = self.lengths_m()
+        """One plant step: settle on the pairs' free lengths now (each shaft part way along its drive's
+        interpolation) and load every drive with its pair's tension."""
+        wall_s, now_s = time.time(), time.monotonic()
+        counts = [drive.shaft_counts(now_s) for drive, _ in self._pairs]
+        lengths = np.array([model.length_m(c) for (_, model), c in zip(self._pairs, counts, strict=True)])
         self.plant.payload_n = sum(tether.apply(float(self.state.position_m[2])) for tether in self.tethers)
         state = self.plant.settle(lengths)
-        for (drive, model), tension_n, rated_nm in zip(self._pairs, state.pair_tension_n, self._rated_nm,
-                                                       strict=True):
-            drive.set_load_torque(model.torque_nm(float(tension_n), drive.motor_counts) / rated_nm * 1000.0)
+        for (drive, model), c, tension_n, rated_nm in zip(self._pairs, counts, state.pair_tension_n.tolist(),
+                                                          self._rated_nm, strict=True):
+            drive.set_load_torque(model.torque_nm(tension_n, c) / rated_nm * 1000.0)
         reports = [tether.report() for tether in self.tethers]
         with self._lock:
             self.state, self._tether_reports = state, reports
         if self._plant_log is not None:
-            self._plant_log.write(json.dumps({"t_s": time.time(), "position_m": state.position_m.tolist(),
+            self._plant_log.write(json.dumps({"t_s": wall_s, "position_m": state.position_m.tolist(),
                                               "tension_n": state.pair_tension_n.tolist(),
                                               "lengths_m": lengths.tolist()}) + "\n")
         return state

@@ -10,17 +10,22 @@ blocking the world.
 
 from __future__ import annotations
 
+import binascii
 import contextlib
 import errno
 import os
 import select
 import threading
 import tty
+from collections import deque
 
 import can
 
 _OK = b"\r"
 _ERROR = b"\a"
+_FRAME_KINDS = {ord("t"): (3, False, False), ord("T"): (8, True, False),  # id digits, extended, remote
+                ord("r"): (3, False, True), ord("R"): (8, True, True)}
+_ZERO = ord("0")
 
 
 class SlcanPtyBus(can.BusABC):
@@ -33,8 +38,8 @@ class SlcanPtyBus(can.BusABC):
         self.port_path = os.ttyname(self._follower)
         self.channel_info = f"slcan adapter on {self.port_path}"
         self.is_open = False
-        self._buffer = bytearray()
-        self._pending: list[can.Message] = []
+        self._buffer = b""
+        self._pending: deque[can.Message] = deque()
         self._write_lock = threading.Lock()
         super().__init__(channel=channel, **kwargs)
 
@@ -55,21 +60,24 @@ class SlcanPtyBus(can.BusABC):
         self._write(f"{kind}{ident}{msg.dlc}{data}\r".encode())
 
     def _handle(self, command: bytes) -> can.Message | None:
-        text = command.decode("ascii", errors="replace")
-        if not text:
+        if not command:
             return None
-        head = text[0]
-        if head in "tTrR":
-            id_len = 8 if head in "TR" else 3
+        kind = _FRAME_KINDS.get(command[0])
+        if kind is not None:
+            id_len, extended, remote = kind
+            dlc = command[1 + id_len] - _ZERO if len(command) > 1 + id_len else -1
+            hex_data = command[2 + id_len:]
             try:
-                ident = int(text[1:1 + id_len], 16)
-                dlc = int(text[1 + id_len])
-                data = b"" if head in "rR" else bytes.fromhex(text[2 + id_len:2 + id_len + 2 * dlc])
-            except ValueError:
+                if not 0 <= dlc <= 8 or len(hex_data) != (0 if remote else 2 * dlc):
+                    raise ValueError("bad length")
+                ident = int(command[1:1 + id_len], 16)
+                data = binascii.unhexlify(hex_data)
+            except ValueError:  # binascii.Error is one
                 self._write(_ERROR)
                 return None
-            return can.Message(arbitration_id=ident, is_extended_id=head in "TR", is_remote_frame=head in "rR",
+            return can.Message(arbitration_id=ident, is_extended_id=extended, is_remote_frame=remote,
                                dlc=dlc, data=data, channel=self.channel_info)
+        head = chr(command[0])
         if head == "O":
             self.is_open = True
         elif head == "C":
@@ -86,26 +94,23 @@ class SlcanPtyBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         if self._pending:
-            return self._pending.pop(0), False
+            return self._pending.popleft(), False
         readable, _, _ = select.select([self._leader], [], [], timeout)
         if not readable:
             return None, False
         try:
-            self._buffer += os.read(self._leader, 4096)
+            chunk = os.read(self._leader, 65536)  # everything the agent wrote since: one read, then parse
         except OSError as error:
             if error.errno in (errno.EAGAIN, errno.EIO):
                 return None, False
             raise
-        while True:
-            end = self._buffer.find(b"\r")
-            if end < 0:
-                break
-            command, self._buffer = bytes(self._buffer[:end]), self._buffer[end + 1:]
+        *commands, self._buffer = (self._buffer + chunk).split(b"\r")
+        for command in commands:
             msg = self._handle(command)
             if msg is not None:
                 self._pending.append(msg)
         if self._pending:
-            return self._pending.pop(0), False
+            return self._pending.popleft(), False
         return None, False
 
     def shutdown(self) -> None:

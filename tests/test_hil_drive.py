@@ -18,6 +18,7 @@ from firmware_host import cia402 as od
 from firmware_host.canbus import BusUnavailable, open_bus
 from hil.drive import EDS_PATH, DriveHost, EmulatedDrive, MotorParams
 from hil.faults import inject
+from hil.slcan_pty import SlcanPtyBus
 from hil.transport import make_link
 
 NODE = 5
@@ -115,8 +116,41 @@ def test_pdos_configured_by_the_library_and_sent_on_sync(bench) -> None:
         node.rpdo[1].transmit()
         network.sync.transmit()
         node.tpdo[1].wait_for_reception(timeout=1.0)
+    # Each SYNC's TPDO samples the shaft where the previous target took it: one interpolation period behind.
+    wait_for(lambda: node.tpdo[1]["Position actual value"].raw == 1900, what="TPDO with the last-but-one target")
+    network.sync.transmit()
     wait_for(lambda: node.tpdo[1]["Position actual value"].raw == 2000, what="TPDO with the last target")
     assert od.decode_state(node.tpdo[1]["Statusword"].raw) is od.State.OPERATION_ENABLED
+
+
+def _sdo_write(drive: EmulatedDrive, index: int, subindex: int, value: int, size: int, now_s: float) -> None:
+    command = 0x23 | ((4 - size) << 2)  # expedited download with the size indicated
+    data = bytes([command, index & 0xFF, index >> 8, subindex]) + value.to_bytes(size, "little", signed=value < 0)
+    drive.on_frame(can.Message(arbitration_id=0x600 + NODE, data=data.ljust(8, b"\0"), is_extended_id=False), now_s)
+
+
+def test_csp_shaft_moves_linearly_between_syncs_and_holds_at_the_target() -> None:
+    sent: list[can.Message] = []
+    drive = EmulatedDrive(NODE, sent.append, MotorParams(max_accel_counts_s2=1e9), now_s=0.0)
+    drive.on_frame(can.Message(arbitration_id=0, data=bytes([0x01, NODE]), is_extended_id=False), 0.0)
+    _sdo_write(drive, od.MODES_OF_OPERATION, 0, od.MODE_CSP, 1, 0.0)
+    _sdo_write(drive, od.DIGITAL_OUTPUTS, 1, 0, 4, 0.0)  # brake released
+    for word in (od.CW_SHUTDOWN, od.CW_SWITCH_ON, od.CW_ENABLE_OPERATION):
+        _sdo_write(drive, od.CONTROLWORD, 0, word, 2, 0.0)
+    assert drive.state is od.State.OPERATION_ENABLED and drive.interpolation_period_s == pytest.approx(0.004)
+    sync = can.Message(arbitration_id=0x80, data=b"", is_extended_id=False)
+    _sdo_write(drive, od.TARGET_POSITION, 0, 1000, 4, 1.0)
+    drive.on_frame(sync, 1.0)
+    assert drive.shaft_counts(1.0) == pytest.approx(0.0)
+    assert drive.shaft_counts(1.002) == pytest.approx(500.0)
+    assert drive.shaft_counts(1.010) == pytest.approx(1000.0)  # no SYNC yet: holds at the target
+    # An early SYNC completes the previous segment first, then heads for the next target.
+    _sdo_write(drive, od.TARGET_POSITION, 0, 2000, 4, 1.003)
+    drive.on_frame(sync, 1.003)
+    assert drive.position_counts == 1000
+    assert drive.shaft_counts(1.005) == pytest.approx(1500.0)
+    drive.tick(1.020)
+    assert drive.motor_counts == pytest.approx(2000.0) and drive.read(od.POSITION_ACTUAL) == 2000
 
 
 def test_emcy_and_heartbeat_consumer_fault(bench) -> None:
@@ -181,3 +215,22 @@ def test_slcan_adapter_on_a_pty_speaks_to_python_can() -> None:
     finally:
         agent.shutdown()
         link.drive_bus.shutdown()
+
+
+def test_slcan_adapter_parses_a_burst_and_rings_on_malformed_frames() -> None:
+    bus = SlcanPtyBus()
+    port = os.open(bus.port_path, os.O_RDWR | os.O_NOCTTY)
+    try:
+        # One write: open, two good frames, a short data field, a bad dlc, a bad hex digit, a good remote frame.
+        os.write(port, b"O\rt1232AABB\rT1ABCDE0F0\r\rt12320A\rt1239\rt1231ZZ\rr7011\r")
+        frames = [bus.recv(1.0) for _ in range(3)]
+        assert [(f.arbitration_id, f.is_extended_id, f.is_remote_frame, bytes(f.data)) for f in frames] == [
+            (0x123, False, False, b"\xaa\xbb"), (0x1ABCDE0F, True, False, b""), (0x701, False, True, b"")]
+        assert bus.recv(0.05) is None
+        replies = b""
+        while replies.count(b"\a") < 3:
+            replies += wait_for(lambda: os.read(port, 64), 2.0, "the adapter's replies")
+        assert replies == b"\r\a\a\a"  # O acknowledged, three malformed frames refused
+    finally:
+        os.close(port)
+        bus.shutdown()
