@@ -176,6 +176,7 @@ class Coordinator:
         self.runner = MoveRunner(self.fleet, self.config.motion, clock)
         self.jogs = JogLeases(self.fleet, clock=clock)
         self._replies = p.Outbox(REPLY_SENDER, clock=time.time)
+        self._operators = p.CommandVerifier(keyring, window_s=p.OPERATOR_WINDOW_S, expected=p.OperatorRequest)
         self.estimator = Estimator(robot, self._pair_readings, self._publish_estimate,
                                    config=self.config.estimator, clock=clock)
         self.tether = TetherControl(self.fleet, tether_agent, lambda: self.robot, self.estimator, self.config.tether,
@@ -409,6 +410,15 @@ class Coordinator:
         except Exception as error:  # e.g. a payload type zenoh should never hand us
             return p.OperatorReply(ok=False, code="invalid_input", message=f"bad request: {error}")
         body = message.body
+        if body.signed:
+            verdict = self._operators.verify(payload, key_expr)
+            if not verdict.accepted:
+                reply = p.OperatorReply(
+                    ok=False, code="unauthenticated",
+                    message=f"{type(body).__name__} refused: {verdict.reason}: {verdict.detail}. Requests that act "
+                            "must be signed with a key of the site key file (rdcr --keys FILE or RDCR_KEYS)")
+                self._audit(message.header.sender, p.to_builtins(body), reply)
+                return reply
         try:
             reply = self._dispatch(body)
         except PathRefusal as error:

@@ -192,7 +192,7 @@ class Envelope(msgspec.Struct, frozen=True):
 class _Body(_Finite, tag_field="type"):
     """Base of message bodies, tagged by ``type``."""
 
-    signed: ClassVar[bool] = False  # True: must be signed (a command to a truck)
+    signed: ClassVar[bool] = False  # True: must be signed (a command to a truck, an operator command that acts)
 
 
 # --- commands to a truck (signed) -------------------------------------------------------------------
@@ -403,8 +403,16 @@ class Estimate(_Body, tag="estimate"):
     robot_hash: str = ""
 
 
+# Operator requests to the coordinator. Those that act (move, jog, home, reset, tether, install) must be
+# signed with a key of the site key file, like commands to a truck (``OPERATOR_WINDOW_S`` of wall clock);
+# status, stop and e-stop are accepted unsigned: anyone on the site network may stop the robot.
+OPERATOR_WINDOW_S = 5.0
+
+
 class MoveRequest(_Body, tag="move"):
     """Move the control point in a straight line to target_m (world frame); 0 limits mean the defaults."""
+
+    signed: ClassVar[bool] = True
 
     target_m: Vector3
     speed_mps: NonNegative = 0.0
@@ -414,6 +422,8 @@ class MoveRequest(_Body, tag="move"):
 
 class PathRequest(_Body, tag="path"):
     """Move through waypoints_m in order (each a straight segment)."""
+
+    signed: ClassVar[bool] = True
 
     waypoints_m: list[Vector3]
     speed_mps: NonNegative = 0.0
@@ -436,6 +446,8 @@ class EStopRequest(_Body, tag="estop_request"):
 class ResetRequest(_Body, tag="reset_request"):
     """Reset an emergency stop / faults (truck and winch empty: all)."""
 
+    signed: ClassVar[bool] = True
+
     truck: str = ""
     winch: str = ""
 
@@ -447,6 +459,8 @@ class StatusRequest(_Body, tag="status"):
 class JogRequest(_Body, tag="jog_request"):
     """Jog one winch at rate_mps for duration_s."""
 
+    signed: ClassVar[bool] = True
+
     truck: Name
     winch: Name
     rate_mps: float
@@ -456,6 +470,8 @@ class JogRequest(_Body, tag="jog_request"):
 class HomeRequest(_Body, tag="home_request"):
     """Declare a winch's current free length."""
 
+    signed: ClassVar[bool] = True
+
     truck: Name
     winch: Name
     length_m: NonNegative
@@ -464,6 +480,8 @@ class HomeRequest(_Body, tag="home_request"):
 class CartesianJogRequest(_Body, tag="cartesian_jog_request"):
     """Jog the control point at velocity_mps (world frame) for duration_s: renewed while held, like a winch jog."""
 
+    signed: ClassVar[bool] = True
+
     velocity_mps: Vector3
     duration_s: Annotated[float, msgspec.Meta(gt=0, le=1.0)]
 
@@ -471,11 +489,15 @@ class CartesianJogRequest(_Body, tag="cartesian_jog_request"):
 class InstallRobotRequest(_Body, tag="install_robot"):
     """Switch the running coordinator to another robot model with the same pairs (a calibrated robot file)."""
 
+    signed: ClassVar[bool] = True
+
     robot_toml: Annotated[str, msgspec.Meta(max_length=1_000_000)]  # the robot file's text
 
 
 class TetherRequest(_Body, tag="tether_request"):
     """Lower (pay out) or raise (reel in) the end-effector's tether by length_m at up to speed_mps, or stop it."""
+
+    signed: ClassVar[bool] = True
 
     action: Literal["lower", "raise", "stop"]
     length_m: NonNegative = 0.0  # > 0 for lower and raise

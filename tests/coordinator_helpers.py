@@ -58,6 +58,7 @@ class ServiceProcess:
                  site: Path = SITE_FILE, audit_log: Path | None = None, max_clock_uncertainty_ms: float = 10.0,
                  env: dict[str, str] | None = None) -> None:
         self.endpoint = endpoint
+        self.keys = keys  # the site key file (it also signs operator requests)
         self.audit_log = audit_log or state_dir / "audit.jsonl"
         command = [sys.executable, "-m", "coordinator.service", "--site", str(site), "--robot", str(robot),
                    "--keys", str(keys), "--listen", endpoint, "--state-dir", str(state_dir),

@@ -187,7 +187,8 @@ def homed_fleet(workdir: Path, **fleet_kwargs: Any) -> Iterator[FleetRun]:
     client = None
     try:
         fleet.start()
-        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="fleet-e2e")
+        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="fleet-e2e",
+                                   keyring=load_keyring(fleet.key_path))
         robot = load_robot(ROBOT_FILE)
         bring_up(client, robot, START_M, max_uncertainty_s=fleet.max_clock_uncertainty_ms * 1e-3)
         yield FleetRun(fleet, client, robot)

@@ -33,6 +33,7 @@ from coordinator.cli.main import run as run_rdcr
 from coordinator.measurements import load_measurements
 from coordinator.robot import load_robot, save_robot
 from firmware_host import protocol as p
+from firmware_host.keys import load_keyring
 from hil.fleet import HilFleet, all_homed, all_present, home_all, start_move, wait_move_end, wait_status
 
 HEIGHT_M = 2.0
@@ -115,7 +116,8 @@ def _homed_fleet(workdir: Path, on_started: Callable[[HilFleet], None]) -> Itera
     try:
         fleet.start()
         on_started(fleet)
-        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="guided-test")
+        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="guided-test",
+                                   keyring=load_keyring(fleet.key_path))
         robot = load_robot(ROBOT_FILE)
         wait_status(client, lambda data: all_present(data, 5e-3), 60.0, "every truck present")
         for attempt in range(3):
@@ -199,7 +201,7 @@ def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_
 
     def start_session(fleet: HilFleet) -> None:  # the CLI's start-up (15-40 s under load) overlaps the homing
         argv.extend([*RDCR, "calibrate", "guided", str(robot_path), str(measurements_path), "--connect",
-                     fleet.endpoint, "--site-name", fleet.site_name, "--timeout", "30",
+                     fleet.endpoint, "--site-name", fleet.site_name, "--keys", str(fleet.key_path), "--timeout", "30",
                      "--control-point-height-m", str(HEIGHT_M)])
         sessions.append(Session([*argv, "--region", REGION, "--spacing-m", "1", "--speed", str(SPEED_MPS)],
                                 tmp_path / "guided.stderr"))

@@ -39,9 +39,9 @@ def rdcr_process(*args: str) -> subprocess.CompletedProcess:
 
 
 def rdcr(capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch, *args: str,
-         endpoint: str | None = None, site: str | None = None) -> tuple[int, str, str]:
+         endpoint: str | None = None, site: str | None = None, keys: Path | None = None) -> tuple[int, str, str]:
     """`rdcr ARGS` in this process (the same entry point as the script): exit code, stdout, stderr."""
-    for name, value in (("RDCR_CONNECT", endpoint), ("RDCR_SITE", site)):
+    for name, value in (("RDCR_CONNECT", endpoint), ("RDCR_SITE", site), ("RDCR_KEYS", keys and str(keys))):
         if value is None:
             monkeypatch.delenv(name, raising=False)
         else:
@@ -64,15 +64,22 @@ def test_status_and_refused_commands(service: ServiceProcess, capsys, monkeypatc
     assert code == 0 and "not ready to move" in out and "t2" in out
 
     code, _, err = rdcr(capsys, monkeypatch, "move", "1", "0", "3", "--speed", "0.2", endpoint=service.endpoint,
-                        site=str(SITE_FILE))
+                        site=str(SITE_FILE))  # no key file: refused before anything is sent
+    assert code == 2 and "MoveRequest must be signed with the site key: give --keys FILE or set RDCR_KEYS" in err
+    code, _, err = rdcr(capsys, monkeypatch, "move", "1", "0", "3", "--keys", str(service.keys.parent / "none.toml"),
+                        endpoint=service.endpoint, site=SITE_NAME)
+    assert code == 2 and "none.toml not found" in err
+
+    code, _, err = rdcr(capsys, monkeypatch, "move", "1", "0", "3", "--speed", "0.2", endpoint=service.endpoint,
+                        site=str(SITE_FILE), keys=service.keys)
     assert code == 3 and "truck t1 not present" in err
 
     code, _, err = rdcr(capsys, monkeypatch, "jog", "t9/w1", "0.1", "--for", "1", endpoint=service.endpoint,
-                        site=SITE_NAME)
+                        site=SITE_NAME, keys=service.keys)
     assert code == 2 and "unknown truck 't9'" in err
 
     code, _, err = rdcr(capsys, monkeypatch, "scan", "--height", "3", "--spacing", "2", "--", "-5,-5", "5,-5", "5,5",
-                        "-5,5", endpoint=service.endpoint, site=SITE_NAME)
+                        "-5,5", endpoint=service.endpoint, site=SITE_NAME, keys=service.keys)
     assert code == 3 and "truck t1 not present" in err  # a valid path request, refused for the fleet
     code, _, err = rdcr(capsys, monkeypatch, "scan", "site", "--height", "3", "--spacing", "2",
                         endpoint=service.endpoint, site=SITE_NAME)

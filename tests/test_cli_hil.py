@@ -17,6 +17,7 @@ from fleet_helpers import CLOCK_BOUND_MS, ROBOT_FILE, SITE_FILE, START_M, TRUCK_
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import load_robot
+from firmware_host.keys import load_keyring
 from hil.fleet import HilFleet, all_present, status, wait_ready, wait_status
 
 RDCR = str(Path(sys.executable).parent / "rdcr")
@@ -26,7 +27,7 @@ class Cli:
     """Runs `rdcr ... --json` against one fleet's coordinator."""
 
     def __init__(self, fleet: HilFleet) -> None:
-        self.connection = ["--connect", fleet.endpoint, "--site-name", fleet.site_name]
+        self.connection = ["--connect", fleet.endpoint, "--site-name", fleet.site_name, "--keys", str(fleet.key_path)]
 
     def __call__(self, *argv: str, timeout_s: float = 120.0) -> tuple[int, dict[str, Any]]:
         done = subprocess.run([RDCR, *argv, *self.connection, "--json"], capture_output=True, text=True,
@@ -56,7 +57,8 @@ def fleet(tmp_path_factory: pytest.TempPathFactory):
     client = None
     try:
         fleet.start()
-        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="cli-hil-test")
+        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="cli-hil-test",
+                                   keyring=load_keyring(fleet.key_path))
         wait_status(client, lambda d: all_present(d, CLOCK_BOUND_MS * 1e-3), 60.0, "every truck present")
         yield fleet, client
     finally:

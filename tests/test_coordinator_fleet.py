@@ -34,10 +34,12 @@ class Rig:
     """A coordinator process, a client and one peer per truck."""
 
     def __init__(self, tmp_path: Path, *, follow: bool = False) -> None:
-        self.keyring = generate_key_file(tmp_path / "keys.toml", "k1")
+        self.key_path = tmp_path / "keys.toml"
+        self.keyring = generate_key_file(self.key_path, "k1")
         self.robot = load_robot(ROBOT_FILE)
         self.service = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
-        self.client = CoordinatorClient(self.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester")
+        self.client = CoordinatorClient(self.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester",
+                                        keyring=self.keyring)
         self.peers = {name: TruckPeer(self.service.endpoint, name, self.robot, START_M, self.keyring,
                                       offset_s=offset, follow=follow)
                       for name, offset in OFFSETS_S.items()}
@@ -291,6 +293,7 @@ def test_moves_complete_and_a_stop_ends_on_the_path(following_rig: Rig, capsys, 
     rig = following_rig
     rig.wait_ready()
     monkeypatch.setenv("RDCR_CONNECT", rig.service.endpoint)
+    monkeypatch.setenv("RDCR_KEYS", str(rig.key_path))
     monkeypatch.setenv("RDCR_SITE", SITE_NAME)
     capsys.readouterr()
     assert run(["move", "0.6", "0.3", "3", "--wait"]) == 0  # the CLI waits for the coordinator's verdict

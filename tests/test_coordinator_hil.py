@@ -16,6 +16,7 @@ from coordinator.cli.main import run
 from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import load_robot
 from firmware_host import protocol as p
+from firmware_host.keys import load_keyring
 from hil.fleet import HilFleet
 
 EXAMPLES = ROBOT_FILE.parent
@@ -42,7 +43,8 @@ def test_home_move_and_stop_on_the_hil_fleet(fleet: HilFleet, capsys, monkeypatc
     robot = load_robot(ROBOT_FILE)
     monkeypatch.setenv("RDCR_CONNECT", fleet.endpoint)
     monkeypatch.setenv("RDCR_SITE", SITE_NAME)
-    with CoordinatorClient(fleet.endpoint, SITE_NAME, timeout_s=20.0) as client:
+    monkeypatch.setenv("RDCR_KEYS", str(fleet.key_path))
+    with CoordinatorClient(fleet.endpoint, SITE_NAME, timeout_s=20.0, keyring=load_keyring(fleet.key_path)) as client:
         def status() -> dict:
             return client.request(p.StatusRequest()).data
 

@@ -12,10 +12,11 @@ from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, ServiceProcess
 
 from coordinator.audit import read_audit_log
 from coordinator.cli.fleet import CoordinatorClient
+from coordinator.errors import InputError
 from coordinator.service import main
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import protocol as p
-from firmware_host.keys import generate_key_file
+from firmware_host.keys import generate_key_file, load_keyring
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +32,8 @@ def service(tmp_path_factory: pytest.TempPathFactory):
 
 @pytest.fixture
 def client(service: ServiceProcess):
-    with CoordinatorClient(service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester") as connection:
+    with CoordinatorClient(service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester",
+                           keyring=load_keyring(service.keys)) as connection:
         yield connection
 
 
@@ -94,6 +96,43 @@ def test_bad_requests_get_clear_codes(service: ServiceProcess, client: Coordinat
     assert entries[3]["request"] == p.to_builtins(p.JogRequest("t9", "w1", 0.1, 1.0))
 
 
+def signed_request(client: CoordinatorClient, payload: bytes) -> p.OperatorReply:
+    """Send a ready-made payload on the request key and return the reply."""
+    key = p.coordinator_request_key(SITE_NAME)
+    replies = list(client.session.get(key, payload=payload, timeout=10.0))
+    assert len(replies) == 1 and replies[0].ok is not None
+    return p.unpack(replies[0].ok.payload, key, p.OperatorReply).body
+
+
+@pytest.mark.timeout(60)
+def test_requests_that_act_must_be_signed_fresh_and_new(service: ServiceProcess, client: CoordinatorClient,
+                                                        tmp_path: Path):
+    logged = len(read_audit_log(service.audit_log))
+    key = p.coordinator_request_key(SITE_NAME)
+    home = p.HomeRequest("t1", "w1", 20.0)
+    site_keys = load_keyring(service.keys)
+    signed = p.Outbox("operator", keyring=site_keys).pack(key, home)
+    envelope = msgspec.msgpack.decode(signed, type=p.Envelope)
+    unsigned = msgspec.msgpack.encode(p.Envelope(envelope.header, envelope.body))
+    forged = p.Outbox("operator", keyring=generate_key_file(tmp_path / "other.toml", "k1")).pack(key, home)
+    stale = p.Outbox("operator", keyring=site_keys, clock=lambda: 0.0).pack(key, home)
+    for payload, reason in ((unsigned, "unsigned"), (forged, "bad_mac"), (stale, "stale")):
+        reply = signed_request(client, payload)
+        assert not reply.ok and reply.code == "unauthenticated", reply
+        assert reply.message.startswith(f"HomeRequest refused: {reason}: ") and "--keys" in reply.message
+    first = signed_request(client, signed)  # accepted, and answered: no truck t1 to home here
+    assert first.code != "unauthenticated" and "truck t1 not present" in first.message, first
+    replayed = signed_request(client, signed)
+    assert replayed.code == "unauthenticated" and "replayed" in replayed.message, replayed
+    with CoordinatorClient(service.endpoint, SITE_NAME, timeout_s=10.0, sender="crew-phone") as keyless:
+        assert keyless.request(p.StopRequest("anyone may stop")).ok  # stop, e-stop and status need no key
+        with pytest.raises(InputError, match="MoveRequest must be signed with the site key: give --keys"):
+            keyless.request(p.MoveRequest(target_m=(1.0, 0.0, 3.0)))  # refused before anything is sent
+    entries = read_audit_log(service.audit_log)[logged:]
+    assert [entry["code"] for entry in entries[:3]] == ["unauthenticated"] * 3
+    assert [entry["accepted"] for entry in entries] == [False] * 5 + [True]  # the stop
+
+
 @pytest.mark.timeout(60)
 def test_estop_latches_across_restart_and_sigterm_exits_zero(tmp_path: Path):
     generate_key_file(tmp_path / "keys.toml", "k1")
@@ -106,7 +145,8 @@ def test_estop_latches_across_restart_and_sigterm_exits_zero(tmp_path: Path):
         first.kill()
     second = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state")
     try:
-        with CoordinatorClient(second.endpoint, SITE_NAME, timeout_s=10.0) as client:
+        with CoordinatorClient(second.endpoint, SITE_NAME, timeout_s=10.0,
+                               keyring=load_keyring(tmp_path / "keys.toml")) as client:
             status = client.request(p.StatusRequest()).data
             assert status["estop_latched"] and status["estop_reason"] == "drill"
             refused = client.request(p.MoveRequest(target_m=(0.0, 0.0, 3.0)))

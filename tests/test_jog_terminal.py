@@ -32,7 +32,7 @@ from coordinator.kinematics import cable_rates
 from coordinator.robot import load_robot
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import protocol as p
-from firmware_host.keys import generate_key_file
+from firmware_host.keys import generate_key_file, load_keyring
 
 RDCR = [sys.executable, "-c", "from coordinator.cli.main import main; main()"]
 RATE_MPS = 0.2
@@ -131,7 +131,8 @@ class Rig:
         """`rdcr jog ...` with the pseudo-terminal as its stdin, once its terminal is switched."""
         process = subprocess.Popen(
             [*RDCR, "jog", *flags, "--rate", str(RATE_MPS), "--first-lease", str(FIRST_S), "--repeat-lease",
-             str(REPEAT_S), "--connect", self.service.endpoint, "--site-name", SITE_NAME, "--timeout", "20"],
+             str(REPEAT_S), "--connect", self.service.endpoint, "--site-name", SITE_NAME, "--keys",
+             str(self.service.keys), "--timeout", "20"],
             stdin=self.follower, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
         _read_until(process, "hold-jog ")
         return process
@@ -246,7 +247,8 @@ def test_cartesian_hold_jog_drives_every_pair_at_its_cable_rate_and_stops_on_rel
         if process.poll() is None:
             process.kill()
         process.wait(timeout=10)
-    with CoordinatorClient(rig.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester") as client:
+    with CoordinatorClient(rig.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester",
+                           keyring=load_keyring(rig.service.keys)) as client:
         refused = client.request(p.CartesianJogRequest((0.0, 0.0, 5.0), 0.3))
         assert not refused.ok and "exceeds the speed limit" in refused.message, refused.message
         audit = [json.loads(line) for line in rig.service.audit_log.read_text().splitlines()]
@@ -259,7 +261,8 @@ def test_cartesian_hold_jog_drives_every_pair_at_its_cable_rate_and_stops_on_rel
 def test_cartesian_jog_is_refused_where_it_would_leave_the_workspace(tmp_path: Path) -> None:
     # 0.55 m inside the workspace's edge towards -y (t3's cables would go slack past it).
     with _rig(tmp_path, (0.0, -13.2, 3.0)) as setup, CoordinatorClient(
-            setup.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester") as client:
+            setup.service.endpoint, SITE_NAME, timeout_s=10.0, sender="tester",
+            keyring=load_keyring(setup.service.keys)) as client:
         outward = client.request(p.CartesianJogRequest((0.0, -0.5, 0.0), 1.0))  # 0.75 m ahead in 1.5 s
         assert not outward.ok and outward.code == "refused_path" and "pair t3/w1" in outward.message, outward.message
         assert not setup.jogs(truck="t3")

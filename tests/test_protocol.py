@@ -87,8 +87,12 @@ def test_every_command_is_accepted_by_the_verifier():
     clock = ManualClock()
     outbox = p.Outbox("coordinator", keyring=keyring(), clock=clock)
     verifier = p.CommandVerifier(keyring(), clock=clock)
-    commands = [body for body in EVERY_MESSAGE if body.signed]
-    assert len(commands) == len(p.Command.__args__)
+    commands = [body for body in EVERY_MESSAGE if isinstance(body, p.Command.__args__)]
+    assert len(commands) == len(p.Command.__args__) and all(body.signed for body in commands)
+    # Operator requests that act are signed too; status, stop and e-stop never need a key.
+    requests = [body for body in EVERY_MESSAGE if isinstance(body, p.OperatorRequest.__args__)]
+    unsigned = {type(body) for body in requests if not body.signed}
+    assert unsigned == {p.StatusRequest, p.StopRequest, p.EStopRequest}
     for body in commands:
         verdict = verifier.verify(outbox.pack(KEY, body), KEY)
         assert verdict.accepted, verdict

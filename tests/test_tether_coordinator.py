@@ -155,7 +155,7 @@ def test_payload_follows_the_tension_with_hysteresis(rig):
 def test_lower_raise_and_stop_send_jog_by_and_hold(rig):
     coordinator, peer = rig
     _payload_is(coordinator, 15.0, True)
-    reply = coordinator.handle(_request(p.TetherRequest("lower", 1.5, 0.2)))
+    reply = coordinator.handle(_request(coordinator, p.TetherRequest("lower", 1.5, 0.2)))
     assert reply.ok and reply.data["target_m"] == pytest.approx(2.0)
     wait_for(lambda: peer.sent(p.JogBy), 5.0, "JogBy at the peer")
     assert peer.sent(p.JogBy) == [p.JogBy("tether", 1.5, 0.2)]
@@ -163,22 +163,23 @@ def test_lower_raise_and_stop_send_jog_by_and_hold(rig):
     assert any("tether ee/tether is lowering to 2.000 m" in text for text in coordinator.status()["not_ready"])
     peer.rate_mps = 0.2
     wait_for(lambda: "moving at +0.200" in _tether(coordinator)["busy"], 5.0, "the tether seen moving")
-    refused = coordinator.handle(_request(p.TetherRequest("raise", 0.5)))
+    refused = coordinator.handle(_request(coordinator, p.TetherRequest("raise", 0.5)))
     assert not refused.ok and refused.code == "refused" and "moving at +0.200 m/s" in refused.message
-    assert coordinator.handle(_request(p.TetherRequest("stop"))).ok
+    assert coordinator.handle(_request(coordinator, p.TetherRequest("stop"))).ok
     wait_for(lambda: peer.sent(p.Hold), 5.0, "Hold at the peer")
     assert peer.sent(p.Hold) == [p.Hold("tether")]
     peer.rate_mps, peer.length_m = 0.0, 1.3
     wait_for(lambda: not _tether(coordinator)["busy"], 5.0, "the tether at rest")
     assert not any("tether" in text for text in coordinator.status()["not_ready"])
-    reply = coordinator.handle(_request(p.TetherRequest("raise", 0.8)))  # default speed
+    reply = coordinator.handle(_request(coordinator, p.TetherRequest("raise", 0.8)))  # default speed
     assert reply.ok, reply.message
     wait_for(lambda: len(peer.sent(p.JogBy)) == 2, 5.0, "the second JogBy")
     assert peer.sent(p.JogBy)[1] == p.JogBy("tether", -0.8, 0.1)
 
 
-def _request(body: object) -> bytes:
-    return p.Outbox("tester").pack(p.coordinator_request_key(SITE_NAME), body)
+def _request(coordinator: Coordinator, body: object) -> bytes:
+    """A request signed with the site keys (the coordinator's own key file), as `rdcr --keys` sends it."""
+    return p.Outbox("tester", keyring=coordinator.fleet.outbox.keyring).pack(p.coordinator_request_key(SITE_NAME), body)
 
 
 @pytest.mark.timeout(60)
@@ -187,7 +188,7 @@ def test_refusals_name_the_reason(rig):
     wait_for(lambda: _tether(coordinator)["length_m"] is not None, 5.0, "tether telemetry")
 
     def refused(body: p.TetherRequest) -> str:
-        reply = coordinator.handle(_request(body))
+        reply = coordinator.handle(_request(coordinator, body))
         assert not reply.ok, reply
         return f"{reply.code}: {reply.message}"
 
@@ -202,9 +203,9 @@ def test_refusals_name_the_reason(rig):
     assert "the winch is faulted (overload" in refused(p.TetherRequest("lower", 0.1))
     peer.fault = ""
     wait_for(lambda: not _tether(coordinator)["fault"], 5.0, "the fault cleared")
-    assert coordinator.handle(_request(p.EStopRequest("test"))).ok
+    assert coordinator.handle(_request(coordinator, p.EStopRequest("test"))).ok
     assert "e-stop latched" in refused(p.TetherRequest("lower", 0.1))
-    assert coordinator.handle(_request(p.TetherRequest("stop"))).ok  # a stop is always accepted
+    assert coordinator.handle(_request(coordinator, p.TetherRequest("stop"))).ok  # a stop is always accepted
     assert not peer.sent(p.JogBy)
 
 
@@ -219,7 +220,7 @@ def test_an_agent_without_one_tether_winch_is_refused(tmp_path: Path):
     peer = TetherPeer(endpoint, keyring, role="pair")
     try:
         wait_for(lambda: coordinator.fleet.view(AGENT).presence is not None, 10.0, "presence of the peer")
-        reply = coordinator.handle(_request(p.TetherRequest("stop")))
+        reply = coordinator.handle(_request(coordinator, p.TetherRequest("stop")))
         assert not reply.ok and 'exactly one winch with role "tether" (it has tether=pair)' in reply.message
         assert _tether(coordinator)["payload_kg"] == 0.0  # no tether winch: no payload
     finally:
@@ -236,7 +237,7 @@ def test_no_tether_agent_and_a_tether_agent_named_like_a_truck(tmp_path: Path):
     session = open_session(listen=[free_tcp_endpoint()])
     try:
         coordinator = Coordinator(session, site, robot, keyring, state_dir=tmp_path / "state")
-        reply = coordinator.handle(_request(p.TetherRequest("lower", 1.0)))
+        reply = coordinator.handle(_request(coordinator, p.TetherRequest("lower", 1.0)))
         assert not reply.ok and "has no tether agent (start rdcr-coordinator with --tether-agent" in reply.message
         assert coordinator.status()["tether"]["agent"] is None
         assert coordinator.tether.planning_robot() is coordinator.robot

@@ -25,6 +25,7 @@ from coordinator.robot import GRAVITY_MPS2, load_robot
 from coordinator.statics import cable_tensions
 from firmware_host import protocol as p
 from firmware_host.config import load_truck_config
+from firmware_host.keys import load_keyring
 from firmware_host.winch import CableModel
 from hil.fleet import HilFleet, all_present, home_all, start_move, status, wait_move_end, wait_status
 from hil.tether import DEFAULT_DAUGHTER_MASS_KG
@@ -72,7 +73,8 @@ def fleet(tmp_path_factory):
     client = None
     try:
         fleet.start()
-        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="tether-test")
+        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="tether-test",
+                                   keyring=load_keyring(fleet.key_path))
         wait_status(client, lambda data: all_present(data, CLOCK_BOUND_S), 60.0,
                     "every agent present with its clock synchronised")
         _home_pairs(client)
@@ -94,7 +96,7 @@ def _tether(client: CoordinatorClient) -> dict:
 
 
 def _connection(fleet: HilFleet) -> list[str]:
-    return ["--site-name", fleet.site_name, "--connect", fleet.endpoint]
+    return ["--site-name", fleet.site_name, "--connect", fleet.endpoint, "--keys", str(fleet.key_path)]
 
 
 def _request(client: CoordinatorClient, action: str, length_m: float = 0.0,

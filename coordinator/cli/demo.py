@@ -30,6 +30,7 @@ from coordinator.errors import InputError, Refusal
 from coordinator.robot import load_robot
 from coordinator.site import load_site
 from firmware_host import protocol as p
+from firmware_host.keys import load_keyring
 from hil.measure import PlantLog, deviation_stats, distance_to_polyline
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -92,7 +93,8 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
     with fleet:
         show(f"HIL fleet up: world, coordinator at {fleet.endpoint}, agents t1 t2 t3 (logs in {workdir})")
         site_name = load_site(EXAMPLES / "site-paper.toml").name
-        with CoordinatorClient(fleet.endpoint, site_name, timeout_s=20.0, sender="rdcr-demo") as client:
+        with CoordinatorClient(fleet.endpoint, site_name, timeout_s=20.0, sender="rdcr-demo",
+                               keyring=load_keyring(fleet.key_path)) as client:
             try:
                 bring_up(client, robot, START_M, show=live)
             except (TimeoutError, RuntimeError) as error:

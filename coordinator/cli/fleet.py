@@ -11,8 +11,10 @@
     rdcr jog TRUCK/WINCH --hold [--rate R]     hold + / - on the terminal (coordinator/cli/jog.py)
     rdcr jog --cartesian [--rate R]            hold arrows / PgUp / PgDn: the control point
 
-Connection (every command): ``--connect ENDPOINT`` (env RDCR_CONNECT, default tcp/127.0.0.1:7447) and
-``--site SITE.toml`` or ``--site-name NAME`` (env RDCR_SITE: a site file or a site name). Each command
+Connection (every command): ``--connect ENDPOINT`` (env RDCR_CONNECT, default tcp/127.0.0.1:7447),
+``--site SITE.toml`` or ``--site-name NAME`` (env RDCR_SITE: a site file or a site name) and ``--keys FILE``
+(env RDCR_KEYS, default /etc/rdcr/site-keys.toml when readable): the site key file that signs every request
+that acts (move, jog, home, reset, tether, install; status, stop and e-stop need no key). Each command
 waits for the coordinator's liveliness token (``--timeout``), then sends one ``OperatorRequest`` with
 ``session.get`` and prints the ``OperatorReply``. Exit codes: 0 accepted, 2 bad arguments or input
 (also a request the coordinator found invalid), 3 refused by the coordinator (or a waited-for move that
@@ -38,8 +40,10 @@ from coordinator.cli.jog import add_hold_flags, hold_jog
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError
 from firmware_host import protocol as p
+from firmware_host.keys import KeyFileError, Keyring, load_keyring
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+DEFAULT_KEYS = Path("/etc/rdcr/site-keys.toml")
 DEFAULT_TIMEOUT_S = 5.0
 _WAIT_POLL_S = 0.2
 _ACTIVE_MOVE_STATES = ("running", "stopping")
@@ -75,13 +79,15 @@ class CoordinatorClient:
     """One Zenoh session to the coordinator of ``site``: ``request(body) -> OperatorReply``."""
 
     def __init__(self, connect: str, site: str, *, timeout_s: float = DEFAULT_TIMEOUT_S,
-                 sender: str | None = None) -> None:
+                 sender: str | None = None, keyring: Keyring | None = None) -> None:
+        """``keyring``: the site keys that sign the requests that act (without it only status, stop and
+        e-stop can be sent)."""
         from coordinator.zenoh_session import open_session  # Zenoh only for the commands that need it
 
         self.connect = connect
         self.site = p.check_name(site, "site")
         self.timeout_s = timeout_s
-        self.outbox = p.Outbox(sender or requester_name())
+        self.outbox = p.Outbox(sender or requester_name(), keyring=keyring)
         self.session = open_session(connect=[connect])
         self._available = False
 
@@ -111,7 +117,11 @@ class CoordinatorClient:
                             f"{self.timeout_s:g} s (is rdcr-coordinator running and listening there?)")
 
     def request(self, body: msgspec.Struct) -> p.OperatorReply:
-        """Send one request and return the coordinator's reply (NoCoordinator if none comes)."""
+        """Send one request and return the coordinator's reply (NoCoordinator if none comes; InputError for
+        a request that must be signed when this client has no keys)."""
+        if body.signed and self.outbox.keyring is None:
+            raise InputError(f"{type(body).__name__} must be signed with the site key: give --keys FILE or set "
+                             f"RDCR_KEYS (default {DEFAULT_KEYS}, not readable here)")
         self.wait_available()
         key = p.coordinator_request_key(self.site)
         for reply in self.session.get(key, payload=self.outbox.pack(key, body), timeout=self.timeout_s):
@@ -128,7 +138,7 @@ class CoordinatorClient:
 # ------------------------------------------------------------------------------------ arguments
 
 
-def _connection_flags() -> argparse.ArgumentParser:
+def connection_flags() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     group = common.add_argument_group("connection")
     group.add_argument("--connect", default=os.environ.get("RDCR_CONNECT", DEFAULT_CONNECT),
@@ -137,10 +147,23 @@ def _connection_flags() -> argparse.ArgumentParser:
     group.add_argument("--site-name", help="site name instead of a site file")
     group.add_argument("--timeout", type=finite_float, default=DEFAULT_TIMEOUT_S,
                        help="seconds to wait for the coordinator (default %(default)s)")
+    group.add_argument("--keys", default=os.environ.get("RDCR_KEYS"),
+                       help=f"site key file signing requests that act (env RDCR_KEYS; default {DEFAULT_KEYS})")
     return common
 
 
-def _site_name(args: argparse.Namespace) -> str:
+def _keyring(args: argparse.Namespace) -> Keyring | None:
+    """The site keys from --keys / RDCR_KEYS (InputError if unreadable), else the default file if readable."""
+    path = args.keys or (DEFAULT_KEYS if os.access(DEFAULT_KEYS, os.R_OK) else None)
+    if path is None:
+        return None
+    try:
+        return load_keyring(path)
+    except KeyFileError as error:
+        raise InputError(str(error)) from None
+
+
+def site_name_from_args(args: argparse.Namespace) -> str:
     """The site name from --site-name, --site, or RDCR_SITE (a file path or a name)."""
     if args.site_name:
         return args.site_name
@@ -161,7 +184,7 @@ def _pair(text: str) -> tuple[str, str]:
     return truck, winch
 
 
-def _vertex(text: str) -> tuple[float, float]:
+def vertex(text: str) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError:
@@ -173,7 +196,7 @@ def _vertex(text: str) -> tuple[float, float]:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add status, move, scan, stop, estop, reset, home and jog."""
-    common = _connection_flags()
+    common = connection_flags()
     status = subparsers.add_parser("status", parents=[common], help="coordinator and fleet state")
     status.add_argument("--once", action="store_true", help="one snapshot instead of a live table")
     status.add_argument("--interval", type=finite_float, default=0.5, help="live refresh period, s")
@@ -219,11 +242,11 @@ def _motion_flags(parser: argparse.ArgumentParser) -> None:
 # ------------------------------------------------------------------------------------ handlers
 
 
-def _client(args: argparse.Namespace) -> CoordinatorClient:
-    return CoordinatorClient(args.connect, _site_name(args), timeout_s=args.timeout)
+def client_from_args(args: argparse.Namespace) -> CoordinatorClient:
+    return CoordinatorClient(args.connect, site_name_from_args(args), timeout_s=args.timeout, keyring=_keyring(args))
 
 
-def _body(build: Any, **fields: Any) -> msgspec.Struct:
+def request_body(build: Any, **fields: Any) -> msgspec.Struct:
     """Build a request; a field the protocol refuses (range, NaN) is an InputError naming it.
 
     Field constraints are checked the way the coordinator will: by decoding the encoded request.
@@ -235,15 +258,15 @@ def _body(build: Any, **fields: Any) -> msgspec.Struct:
         raise InputError(f"invalid request: {error}") from None
 
 
-def _checked(reply: p.OperatorReply) -> p.OperatorReply:
+def checked(reply: p.OperatorReply) -> p.OperatorReply:
     if not reply.ok:
         raise CoordinatorRefused(reply)
     return reply
 
 
 def _simple(args: argparse.Namespace, body: msgspec.Struct) -> CommandResult:
-    with _client(args) as client:
-        reply = _checked(client.request(body))
+    with client_from_args(args) as client:
+        reply = checked(client.request(body))
     return CommandResult(p.to_builtins(reply), reply.message)
 
 
@@ -257,41 +280,42 @@ def _estop(args: argparse.Namespace) -> CommandResult:
 
 def _reset(args: argparse.Namespace) -> CommandResult:
     truck, _, winch = args.target.partition("/")
-    return _simple(args, _body(p.ResetRequest, truck=truck, winch=winch))
+    return _simple(args, request_body(p.ResetRequest, truck=truck, winch=winch))
 
 
 def _home(args: argparse.Namespace) -> CommandResult:
     truck, winch = args.pair
-    return _simple(args, _body(p.HomeRequest, truck=truck, winch=winch, length_m=args.length))
+    return _simple(args, request_body(p.HomeRequest, truck=truck, winch=winch, length_m=args.length))
 
 
 def _jog(args: argparse.Namespace) -> CommandResult:
     if args.hold or args.cartesian:
-        with _client(args) as client:
+        with client_from_args(args) as client:
             return hold_jog(args, client)
     if args.pair is None or args.rate is None or args.duration is None:
         raise InputError("jog: give TRUCK/WINCH RATE --for SECONDS (or --hold / --cartesian to jog while a key "
                          "is held)")
     truck, winch = args.pair
-    return _simple(args, _body(p.JogRequest, truck=truck, winch=winch, rate_mps=args.rate, duration_s=args.duration))
+    return _simple(args, request_body(p.JogRequest, truck=truck, winch=winch, rate_mps=args.rate,
+                                      duration_s=args.duration))
 
 
 def _start_move(args: argparse.Namespace, body: msgspec.Struct) -> CommandResult:
-    with _client(args) as client:
-        reply = _checked(client.request(body))
+    with client_from_args(args) as client:
+        reply = checked(client.request(body))
         if not args.wait:
             return CommandResult(p.to_builtins(reply), reply.message)
-        move = _wait_for_move(client, reply.move_id)
+        move = wait_for_move(client, reply.move_id)
     payload = {**p.to_builtins(reply), "move": move}
     text = f"{reply.message}\nmove {reply.move_id} {move['state']}: {move['reason']}"
     return CommandResult(payload, text, exit_code=0 if move["state"] == "done" else 3)
 
 
-def _wait_for_move(client: CoordinatorClient, move_id: str) -> dict[str, Any]:
+def wait_for_move(client: CoordinatorClient, move_id: str) -> dict[str, Any]:
     """Poll status until move ``move_id`` has ended; its final status. Ctrl-C stops the move, then exits."""
     try:
         while True:
-            status = _checked(client.request(p.StatusRequest())).data
+            status = checked(client.request(p.StatusRequest())).data
             move = status.get("move") or {}
             if move.get("move_id") != move_id:
                 return {"move_id": move_id, "state": "unknown", "reason": "the coordinator no longer reports it"}
@@ -305,7 +329,7 @@ def _wait_for_move(client: CoordinatorClient, move_id: str) -> dict[str, Any]:
 
 
 def _move(args: argparse.Namespace) -> CommandResult:
-    return _start_move(args, _body(p.MoveRequest, target_m=tuple(args.target), speed_mps=args.speed,
+    return _start_move(args, request_body(p.MoveRequest, target_m=tuple(args.target), speed_mps=args.speed,
                                    accel_mps2=args.accel))
 
 
@@ -351,7 +375,7 @@ def _scan(args: argparse.Namespace) -> CommandResult:
         polygon = load_site(args.site).search_area_m
     else:
         try:
-            polygon = np.array([_vertex(text) for text in args.area])
+            polygon = np.array([vertex(text) for text in args.area])
         except argparse.ArgumentTypeError as error:
             raise InputError(f"scan: {error}") from None
         if len(polygon) < 3:
@@ -366,18 +390,19 @@ def _scan(args: argparse.Namespace) -> CommandResult:
     waypoints = lawnmower(polygon, args.height, args.spacing, inside)
     if not waypoints:
         raise InputError(f"scan: no part of the area is reachable at z = {args.height} m")
-    return _start_move(args, _body(p.PathRequest, waypoints_m=waypoints, speed_mps=args.speed, accel_mps2=args.accel))
+    return _start_move(args, request_body(p.PathRequest, waypoints_m=waypoints, speed_mps=args.speed,
+                                          accel_mps2=args.accel))
 
 
 def _status(args: argparse.Namespace) -> CommandResult:
-    with _client(args) as client:
+    with client_from_args(args) as client:
         if args.once or args.json:
-            status = _checked(client.request(p.StatusRequest())).data
+            status = checked(client.request(p.StatusRequest())).data
             return CommandResult(status, format_status(status))
         status: dict[str, Any] = {}
         try:
             while True:
-                status = _checked(client.request(p.StatusRequest())).data
+                status = checked(client.request(p.StatusRequest())).data
                 sys.stdout.write("\x1b[H\x1b[2J" + format_status(status) + "\n")
                 sys.stdout.flush()
                 time.sleep(args.interval)

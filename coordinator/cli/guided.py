@@ -44,11 +44,11 @@ from coordinator.calibration_guided import (
 from coordinator.cli.calibrate import _stamp, _write_reports
 from coordinator.cli.fleet import (
     CoordinatorClient,
-    _checked,
-    _connection_flags,
-    _site_name,
-    _vertex,
-    _wait_for_move,
+    checked,
+    client_from_args,
+    connection_flags,
+    vertex,
+    wait_for_move,
 )
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError, Refusal
@@ -165,7 +165,7 @@ class GuidedCalibration:
     # --- the session ---------------------------------------------------------------------------
     def run(self) -> CommandResult:
         """Talk the crew through the points until the calibration is installed or they quit."""
-        status = _checked(self.client.request(p.StatusRequest())).data
+        status = checked(self.client.request(p.StatusRequest())).data
         self.crew.say(f"guided calibration of {self.robot.name} ({self.robot_path}); coordinator of site "
                       f"{status['site']} runs {status['robot']} ({status['robot_hash'][:12]})")
         if status["robot_hash"] != self.robot.model_hash():
@@ -206,9 +206,9 @@ class GuidedCalibration:
         elif name == "jog":
             self._jog(words)
         elif name == "stop":
-            self.crew.say(_checked(self.client.request(p.StopRequest("guided calibration"))).message)
+            self.crew.say(checked(self.client.request(p.StopRequest("guided calibration"))).message)
         elif name == "reset":
-            self.crew.say(_checked(self.client.request(p.ResetRequest())).message)
+            self.crew.say(checked(self.client.request(p.ResetRequest())).message)
         elif name == "where":
             self.crew.say(self._where())
         elif name == "record":
@@ -228,7 +228,7 @@ class GuidedCalibration:
         return False
 
     def _status(self) -> dict[str, Any]:
-        return _checked(self.client.request(p.StatusRequest())).data
+        return checked(self.client.request(p.StatusRequest())).data
 
     def _position_m(self) -> np.ndarray:
         estimate = self._status()["estimate"]
@@ -246,12 +246,12 @@ class GuidedCalibration:
 
     def _move(self, target_m: np.ndarray) -> None:
         body = p.MoveRequest(tuple(float(v) for v in target_m), speed_mps=self.speed_mps)
-        reply = _checked(self.client.request(body))
+        reply = checked(self.client.request(body))
         self.crew.say(reply.message)
         try:
-            move = _wait_for_move(self.client, reply.move_id)
+            move = wait_for_move(self.client, reply.move_id)
         except KeyboardInterrupt:  # Ctrl-C while moving stops the move, not only this program
-            self.crew.say(_checked(self.client.request(p.StopRequest("guided calibration interrupted"))).message)
+            self.crew.say(checked(self.client.request(p.StopRequest("guided calibration interrupted"))).message)
             raise
         self.crew.say(f"move {reply.move_id} {move['state']}{': ' + move['reason'] if move['reason'] else ''}; "
                       f"{self._where()}")
@@ -265,7 +265,7 @@ class GuidedCalibration:
             body = p.JogRequest(truck, winch, float(rate_mps), float(duration_s))
         except (ValueError, TypeError) as error:
             raise InputError(f"jog: {error}") from None
-        self.crew.say(_checked(self.client.request(body)).message)
+        self.crew.say(checked(self.client.request(body)).message)
 
     def _suggest(self) -> None:
         surveyed = self.measurements.surveyed
@@ -430,7 +430,7 @@ def _guided(args: argparse.Namespace) -> CommandResult:
     region = None
     if args.region:
         try:
-            region = np.array([_vertex(text) for text in args.region.split()])
+            region = np.array([vertex(text) for text in args.region.split()])
         except argparse.ArgumentTypeError as error:
             raise InputError(f"--region: {error}") from None
         if len(region) < 3:
@@ -441,7 +441,7 @@ def _guided(args: argparse.Namespace) -> CommandResult:
         raise InputError(f"--speed: must be >= 0 (0: the coordinator's limit), got {args.speed}")
     answers, echo = _answers(args)
     crew = Crew(answers, sys.stderr if args.json else sys.stdout, echo)
-    with CoordinatorClient(args.connect, _site_name(args), timeout_s=args.timeout) as client:
+    with client_from_args(args) as client:
         session = GuidedCalibration(client, crew, Path(args.robot), Path(args.measurements),
                                     control_point_height_m=args.control_point_height_m, region_m=region,
                                     spacing_m=args.spacing_m, speed_mps=args.speed,
@@ -451,7 +451,7 @@ def _guided(args: argparse.Namespace) -> CommandResult:
 
 def add_guided_parser(commands: argparse._SubParsersAction) -> None:
     """Add ``guided`` to the ``rdcr calibrate`` subcommands."""
-    guided = commands.add_parser("guided", parents=[_connection_flags()],
+    guided = commands.add_parser("guided", parents=[connection_flags()],
                                  help="ground-point calibration with the crew on the live system")
     guided.add_argument("robot", help="robot file to calibrate (its pole tables are the crew's priors)")
     guided.add_argument("measurements", help="measurement file: resumed if it exists, written after every point")

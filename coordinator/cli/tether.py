@@ -17,7 +17,7 @@ import sys
 import time
 from typing import Any
 
-from coordinator.cli.fleet import CoordinatorClient, _body, _checked, _client, _connection_flags
+from coordinator.cli.fleet import CoordinatorClient, checked, client_from_args, connection_flags, request_body
 from coordinator.cli.main import CommandResult, finite_float
 from firmware_host import protocol as p
 
@@ -27,7 +27,7 @@ _WAIT_LIMIT_S = 3600.0
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``tether lower|raise|stop|status``."""
-    common = _connection_flags()
+    common = connection_flags()
     tether = subparsers.add_parser("tether", help="lower or raise the daughter robot on the tether")
     commands = tether.add_subparsers(dest="tether_command", metavar="SUBCOMMAND", parser_class=type(tether))
     for action, help_text in (("lower", "pay the tether out by LENGTH metres"),
@@ -45,9 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _move(args: argparse.Namespace) -> CommandResult:
-    body = _body(p.TetherRequest, action=args.action, length_m=args.length, speed_mps=args.speed)
-    with _client(args) as client:
-        reply = _checked(client.request(body))
+    body = request_body(p.TetherRequest, action=args.action, length_m=args.length, speed_mps=args.speed)
+    with client_from_args(args) as client:
+        reply = checked(client.request(body))
         if not args.wait:
             return CommandResult(p.to_builtins(reply), reply.message)
         tether = wait_at_rest(client)
@@ -61,7 +61,7 @@ def wait_at_rest(client: CoordinatorClient, timeout_s: float = _WAIT_LIMIT_S) ->
     deadline = time.monotonic() + timeout_s
     try:
         while True:
-            tether = _checked(client.request(p.StatusRequest())).data["tether"]
+            tether = checked(client.request(p.StatusRequest())).data["tether"]
             if not tether["busy"] and tether["length_m"] is not None:
                 return tether
             if time.monotonic() > deadline:
@@ -74,14 +74,14 @@ def wait_at_rest(client: CoordinatorClient, timeout_s: float = _WAIT_LIMIT_S) ->
 
 
 def _stop(args: argparse.Namespace) -> CommandResult:
-    with _client(args) as client:
-        reply = _checked(client.request(p.TetherRequest("stop")))
+    with client_from_args(args) as client:
+        reply = checked(client.request(p.TetherRequest("stop")))
     return CommandResult(p.to_builtins(reply), reply.message)
 
 
 def _status(args: argparse.Namespace) -> CommandResult:
-    with _client(args) as client:
-        tether = _checked(client.request(p.StatusRequest())).data["tether"]
+    with client_from_args(args) as client:
+        tether = checked(client.request(p.StatusRequest())).data["tether"]
     return CommandResult(tether, format_tether(tether))
 
 
