@@ -46,6 +46,7 @@ from coordinator.audit import AuditLog
 from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.estimator import Estimator, EstimatorConfig, PairReading
 from coordinator.fleet import FleetConfig, FleetLink
+from coordinator.installed_model import InstalledModelStore
 from coordinator.kinematics import cable_rates
 from coordinator.motion import JogLeases, MotionConfig, Move, MoveRunner
 from coordinator.planner import MotionLimits, PathRefusal, PlannerConfig, plan_path
@@ -145,8 +146,10 @@ class Coordinator:
         config: ServiceConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
         tether_agent: str | None = None,
+        installed: InstalledModelStore | None = None,
     ) -> None:
         self.session = session
+        self.installed = installed  # keeps an installed calibration across restarts (None: not kept)
         self.site = site
         self.robot = robot
         self.robot_hash = robot.model_hash()
@@ -621,10 +624,18 @@ class Coordinator:
         deferred = [truck for truck in dict.fromkeys(pair.truck for pair in robot.pairs)
                     if not self.fleet.send_model(truck)]
         log.info("robot model %s (%s) installed, replacing %s", robot.name, model_hash[:12], previous[:12])
+        kept = ""
+        if self.installed is not None:
+            try:
+                self.installed.save(request.robot_toml, robot)
+                kept = f"; kept in {self.installed.state_dir} for the next start"
+            except OSError as error:
+                log.error("installed model not kept: %s", error)
+                kept = f"; NOT kept across a restart ({error}): restart with --robot set to the calibrated file"
         return p.OperatorReply(
             ok=True, message=f"robot {robot.name} ({model_hash[:12]}) installed, replacing {previous[:12]}; "
                              f"SetModel sent{' (deferred: ' + ', '.join(deferred) + ')' if deferred else ''}; "
-                             "moves wait until every truck confirms it",
+                             f"moves wait until every truck confirms it{kept}",
             data={"robot_hash": model_hash, "previous_hash": previous, "deferred": deferred})
 
     def _cartesian_jog(self, request: p.CartesianJogRequest) -> p.OperatorReply:
@@ -754,6 +765,11 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         site, robot = load_site(args.site), load_robot(args.robot)
+        installed = InstalledModelStore(Path(args.state_dir) if args.state_dir else _default_state_dir(),
+                                        Path(args.robot))
+        robot, why = installed.resolve(robot)
+        if why:
+            log.warning("%s", why)
         keyring = load_keyring(args.keys)
         session = open_session(listen=args.listen, connect=args.connect)
     except (RdcrError, KeyFileError) as error:
@@ -762,8 +778,9 @@ def main(argv: list[str] | None = None) -> None:
     try:
         config = ServiceConfig(max_clock_uncertainty_s=args.max_clock_uncertainty_ms * 1e-3,
                                planner=PlannerConfig(limits=MotionLimits(speed_mps=args.max_speed_mps)))
-        coordinator = Coordinator(session, site, robot, keyring, audit_log=args.audit_log, state_dir=args.state_dir,
-                                  config=config, tether_agent=args.tether_agent)
+        coordinator = Coordinator(session, site, robot, keyring, audit_log=args.audit_log,
+                                  state_dir=installed.state_dir, config=config, tether_agent=args.tether_agent,
+                                  installed=installed)
         coordinator.start()
     except RdcrError as error:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)

@@ -7,12 +7,14 @@ import socket
 from pathlib import Path
 
 import msgspec
+import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, ServiceProcess
 
 from coordinator.audit import read_audit_log
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.errors import InputError
+from coordinator.robot import load_robot, save_robot
 from coordinator.service import main
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import protocol as p
@@ -198,3 +200,32 @@ def test_systemd_ready_watchdog_and_stopping(tmp_path: Path):
             assert messages[-1].startswith("STOPPING=1")
         finally:
             service.kill()
+
+
+@pytest.mark.timeout(60)
+def test_an_installed_calibration_survives_a_restart_until_the_robot_file_changes(tmp_path: Path):
+    keys = tmp_path / "keys.toml"
+    generate_key_file(keys, "k1")
+    robot_file = tmp_path / "robot.toml"
+    robot_file.write_text(ROBOT_FILE.read_text())
+    base = load_robot(robot_file)
+    calibrated = base.with_pulleys(base.pulleys_m + np.array([0.0, 0.0, 0.05]), name="calibrated")  # 5 cm taller
+    calibrated_text = save_robot(calibrated, tmp_path / "calibrated.toml").read_text()
+
+    def running_hash() -> str:
+        service = ServiceProcess(free_tcp_endpoint(), keys, tmp_path / "state", robot=robot_file)
+        try:
+            with CoordinatorClient(service.endpoint, SITE_NAME, timeout_s=10.0, keyring=load_keyring(keys)) as client:
+                if not (tmp_path / "state" / "installed-robot.json").exists():
+                    reply = client.request(p.InstallRobotRequest(calibrated_text))
+                    assert reply.ok and "kept in" in reply.message, reply.message
+                running = client.request(p.StatusRequest()).data["robot_hash"]
+            assert service.stop() == 0
+            return running
+        finally:
+            service.kill()
+
+    assert running_hash() == calibrated.model_hash()  # installed
+    assert running_hash() == calibrated.model_hash()  # restarted on the same robot file: still calibrated
+    robot_file.write_text(robot_file.read_text() + "# re-surveyed\n")  # the operator's newer decision
+    assert running_hash() == base.model_hash()
