@@ -20,7 +20,9 @@ where the platform went is read from the plant's log (the physical truth), never
   onset to a few ms.);
 - clock-offset error: the coordinator's estimate against a direct exchange of the benchmark with each
   truck's clock (over loopback, lowest of 30 round trips, which brackets the truth within half its delay);
-- stalls: the worst gap between plant steps (the world process stalled), for every phase.
+- stalls: the worst gap between plant steps (the world process stalled), for every phase, and the p99 gap;
+- cost: the CPU time of the world process per plant step (its drive hosts included) and of each agent
+  per control cycle, over the trials, with each process's share of one core.
 
 Goals: path deviation < 2 mm RMS and < 5 mm p99 at 1 m/s including stops; clock-offset error < 1 ms;
 e-stop to every winch decelerating p99 < 20 ms. The trials of e-stop and fault repeat while ``--seconds``
@@ -35,6 +37,7 @@ import argparse
 import contextlib
 import datetime
 import json
+import os
 import signal
 import tempfile
 import time
@@ -265,6 +268,36 @@ class FleetBench:
         self.ensure_ready()
 
 
+def process_cpu_s(pid: int) -> float:
+    """User plus system CPU time (s) a running process has used so far (Linux ``/proc``)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class CostMeter:
+    """CPU of the world and the agents between ``__init__`` and ``report`` (neither is restarted by the trials)."""
+
+    def __init__(self, fleet: HilFleet) -> None:
+        self.fleet = fleet
+        self.names = ["world"] + [name for name in fleet.processes if name.startswith("agent-")]
+        self.pids = {name: fleet.processes[name].process.pid for name in self.names}
+        self.cpu_s = {name: process_cpu_s(pid) for name, pid in self.pids.items()}
+        self.began_s = time.monotonic()
+        self.log_mark = PlantLog(fleet.plant_log_path).mark()
+
+    def report(self) -> dict[str, Any]:
+        wall_s = time.monotonic() - self.began_s
+        used_s = {name: process_cpu_s(pid) - self.cpu_s[name] for name, pid in self.pids.items()}
+        records = PlantLog(self.fleet.plant_log_path).since(self.log_mark)
+        gaps_ms = np.diff(records.t_s) * 1e3 if len(records) > 1 else np.zeros(1)
+        cycles = wall_s * self.fleet.cycle_hz
+        return {"core share": {name: used / wall_s for name, used in used_s.items()},
+                "world ms per plant step": used_s["world"] / max(len(records), 1) * 1e3,
+                "agent ms per cycle": {name: used_s[name] / cycles * 1e3 for name in self.names[1:]},
+                "plant step gap p50/p99/max ms": [float(np.percentile(gaps_ms, 50)),
+                                                  float(np.percentile(gaps_ms, 99)), float(gaps_ms.max())]}
+
+
 def _stats_ms(values: list[float]) -> dict[str, float | int | None]:
     if not values:
         return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
@@ -311,6 +344,7 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
         try:
             bring_up(client, load_robot(fleet.robot_path), START_M, max_uncertainty_s=clock_bound_ms * 1e-3)
             up_s = time.monotonic() - began
+            cost = CostMeter(fleet)
             for speed in (0.5, 1.0):
                 for _ in range(2):
                     bench.trial("move", speed)
@@ -331,6 +365,7 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
                 kind = min(count, key=count.__getitem__)
                 bench.trial(kind, 1.0, *repeated[kind], bench.reset)
                 count[kind] += 1
+            costs = cost.report()
         finally:
             bench.client.close()
     trials = bench.trials
@@ -351,6 +386,7 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
             [t.latency_s for t in trials if t.kind == "operator stop" and t.latency_s is not None]),
         "clock offset error": clock,
         "worst plant step gap ms": max(t.worst_plant_gap_s for t in trials) * 1e3,
+        "cost": costs,
         "agent worst stall": "not reported by the agents over the fleet link",
         "goals": {
             "deviation RMS < 2 mm @1 m/s incl. stops": deviation_1["rms_mm"] < GOALS["deviation_rms_mm"],

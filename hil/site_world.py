@@ -10,7 +10,8 @@ robot's load model (``hil.tether.TetherLoad``): its tension loads the tether dri
 
 As a process (``python -m hil.site_world --robot R.toml --config T1.toml ...``) every truck's bus is its
 own slcan pseudo-terminal; it prints ``{"buses": {...}}`` and answers JSON lines on stdin like
-``hil.world`` plus ``{"query": "plant"}``; ``--plant-log FILE`` writes one JSON line per plant step.
+``hil.world`` plus ``{"query": "plant"}``; ``--plant-log FILE`` writes one JSON line per plant step. Like
+``hil.world`` it runs SCHED_FIFO (``--realtime-priority``), the plant never stepping back to back.
 """
 
 from __future__ import annotations
@@ -95,10 +96,9 @@ class SiteWorld:
             self.step()
             next_s += self.plant_period_s
             delay = next_s - time.monotonic()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                next_s = time.monotonic()
+            if delay <= 0:  # late (this step was the catch-up): a full period to the next, never back to back
+                next_s, delay = time.monotonic() + self.plant_period_s, self.plant_period_s
+            self._stop.wait(delay)
 
     def plant_report(self) -> dict[str, Any]:
         """The platform's true state, for tests and benchmarks."""
@@ -132,7 +132,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plant-log", type=Path, default=None, help="JSON lines of the plant's true state")
     parser.add_argument("--daughter-mass-kg", type=float, default=DEFAULT_DAUGHTER_MASS_KG,
                         help="the daughter robot on a tether winch (default %(default)s kg)")
+    single_world.add_realtime_argument(parser)
     args = parser.parse_args(argv)
+    single_world.enter_world_process(args.realtime_priority)
     log_file = args.plant_log.open("w", buffering=1) if args.plant_log else None
     site = SiteWorld(load_robot(args.robot), [load_truck_config(path) for path in args.config], args.transport,
                      tuple(args.start), args.plant_hz, log_file, args.daughter_mass_kg)

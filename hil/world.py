@@ -7,7 +7,8 @@ T.toml ...``) it hosts every truck on its own slcan pseudo-terminal, prints one 
 ``{"buses": {truck_id: {"interface", "channel"}}}`` and then takes JSON commands on stdin, one per line:
 ``{"truck", "winch", "fault", "params"}`` (see ``hil.faults.inject``) or ``{"truck", "winch", "query":
 "drive"}``; each gets one JSON reply line. It exits when stdin closes. Killing an agent leaves its drives
-powered and counting, as on a truck.
+powered and counting, as on a truck. The emulated drives stand for hardware of their own: a world process
+takes SCHED_FIFO priority (``--realtime-priority``, best effort) so that a loaded machine does not stall them.
 """
 
 from __future__ import annotations
@@ -21,12 +22,15 @@ from typing import Any
 
 from firmware_host import cia402 as od
 from firmware_host.config import BusConfig, TruckConfig, WinchConfig, load_truck_config
+from firmware_host.control_loop import enter_realtime
 from firmware_host.winch import CableModel
 from hil import faults
 from hil.drive import DriveHost, EmulatedDrive, MotorParams
 from hil.transport import make_link
 
 DEFAULT_LOAD_TENSION_N = 400.0
+DEFAULT_REALTIME_PRIORITY = 30  # above an agent's control loop (the example truck files suggest 20)
+_GIL_SWITCH_S = 0.0005  # a drive thread woken by a frame waits at most this long for another thread's turn
 
 
 class World:
@@ -109,6 +113,21 @@ def handle_request(world: World, request: dict[str, Any]) -> dict[str, Any]:
     return {"ok": True}
 
 
+def enter_world_process(realtime_priority: int) -> None:
+    """Scheduling of a world process, before it starts threads: a short GIL switch interval and SCHED_FIFO
+    ``realtime_priority`` for every thread (0 or not permitted: best effort)."""
+    sys.setswitchinterval(_GIL_SWITCH_S)
+    if realtime_priority > 0:
+        enter_realtime(realtime_priority)
+
+
+def add_realtime_argument(parser: argparse.ArgumentParser) -> None:
+    """The ``--realtime-priority`` option of a world process."""
+    parser.add_argument("--realtime-priority", type=int, default=DEFAULT_REALTIME_PRIORITY, choices=range(100),
+                        metavar="0-99", help="SCHED_FIFO priority of the emulated drives and the plant, 0 for "
+                        "best effort (default %(default)s)")
+
+
 def serve_requests(handle: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
     """Answer JSON requests on stdin, one reply line each on stdout, until stdin closes."""
     for line in sys.stdin:
@@ -127,7 +146,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--transport", default="slcan", choices=("slcan", "socketcan"),
                         help="how agents in other processes reach the drives")
     parser.add_argument("--start-offset", type=float, default=0.0, help="shaft offset from the homing length, m")
+    add_realtime_argument(parser)
     args = parser.parse_args(argv)
+    enter_world_process(args.realtime_priority)
     world = World(args.transport)
     buses = {}
     for path in args.config:
