@@ -55,6 +55,7 @@ from coordinator.motion import MotionConfig
 from coordinator.robot import load_robot
 from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
+from firmware_host.keys import load_keyring
 from hil.fleet import HilFleet, all_present, bring_up, start_move, status, wait_move_end, wait_ready, wait_status
 from hil.measure import Deviation, PlantLog, deviation_stats
 
@@ -264,7 +265,8 @@ class FleetBench:
     def restart_coordinator(self) -> None:
         self.client.close()
         self.fleet.restart("coordinator")
-        self.client = CoordinatorClient(self.fleet.endpoint, self.fleet.site_name, timeout_s=20.0, sender="bench")
+        self.client = CoordinatorClient(self.fleet.endpoint, self.fleet.site_name, timeout_s=20.0, sender="bench",
+                                        keyring=load_keyring(self.fleet.key_path))
         self.ensure_ready()
 
 
@@ -339,7 +341,8 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
                      EXAMPLES / "site-paper.toml", workdir, START_M, CLOCK_OFFSETS_S, CLOCK_DRIFTS_PPM,
                      cycle_hz=cycle_hz, plant_hz=plant_hz, max_clock_uncertainty_ms=clock_bound_ms, max_speed_mps=1.0)
     with fleet:
-        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="bench")
+        client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="bench",
+                                      keyring=load_keyring(fleet.key_path))
         bench = FleetBench(fleet, client)
         try:
             bring_up(client, load_robot(fleet.robot_path), START_M, max_uncertainty_s=clock_bound_ms * 1e-3)
