@@ -236,13 +236,14 @@ class WinchExecutor:
             raise MotionRefused(f"winch {self.winch.name}: jog speed {speed_mps} m/s exceeds the limit "
                                 f"{self.winch.limits.max_speed_mps} m/s")
 
-    def jog(self, speed_mps: float) -> None:
-        """Dead-man jog: move at ``speed_mps`` (positive pays out); refresh within the lease or it stops."""
+    def jog(self, speed_mps: float, until_s: float | None = None) -> None:
+        """Dead-man jog: move at ``speed_mps`` (positive pays out); refresh within the lease or it stops, and
+        it stops at ``until_s`` (this truck's clock) whatever the refreshes."""
         with self._cond:
             self._require_running("jog")
             self._check_jog_speed(speed_mps)
             t_s = self._now()
-            self._jog_source(t_s).jog(speed_mps, t_s)
+            self._jog_source(t_s).jog(speed_mps, t_s, until_s)
 
     def jog_by(self, distance_m: float, speed_mps: float | None = None) -> float:
         """Incremental jog by ``distance_m``; returns the target length. Refused beyond the allowed range."""

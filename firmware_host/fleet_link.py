@@ -227,7 +227,7 @@ class TruckFleetLink:
                     self._jobs.submit(self._reset_winch, name)
             elif isinstance(body, p.Jog):
                 self._refuse_if_latched("jog")
-                self.agent.executor(body.winch).jog(body.rate_mps)
+                self.agent.executor(body.winch).jog(body.rate_mps, body.until_s)
             elif isinstance(body, p.JogBy):
                 self._refuse_if_latched("jog")
                 self.agent.executor(body.winch).jog_by(body.distance_m, body.speed_mps or None)

@@ -87,18 +87,21 @@ class RampSource:
         self._ruckig.calculate(inp, trajectory)
         self._trajectory, self._t0_s, self._velocity_mode = trajectory, t_s, target_m is None
 
-    def jog(self, speed_mps: float, t_s: float) -> None:
-        """Continuous jog at ``speed_mps`` (positive pays out) until the lease runs out; 0 stops."""
+    def jog(self, speed_mps: float, t_s: float, until_s: float | None = None) -> None:
+        """Continuous jog at ``speed_mps`` (positive pays out) until the lease runs out, or ``until_s`` if that
+        comes first; 0 (or an ``until_s`` already past) stops."""
         with self._lock:
             self._expire(t_s)
             state = self._state(t_s)
-            if speed_mps == 0.0:
+            if speed_mps == 0.0 or (until_s is not None and until_s <= t_s):
                 self._lease_until_s = None
                 self._plan(t_s, state, target_speed_mps=0.0)
                 return
             end = self.bounds_m[1] if speed_mps > 0 else self.bounds_m[0]
             self._plan(t_s, state, target_m=end, speed_mps=abs(speed_mps))
-            self._lease_until_s = None if self.lease_s is None else t_s + self.lease_s
+            ends = [end_s for end_s in (None if self.lease_s is None else t_s + self.lease_s, until_s)
+                    if end_s is not None]
+            self._lease_until_s = min(ends, default=None)
 
     def move_by(self, distance_m: float, t_s: float, speed_mps: float | None = None) -> float:
         """Incremental jog: move ``distance_m`` from the current setpoint (clamped to the bounds).

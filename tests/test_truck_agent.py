@@ -180,6 +180,16 @@ def test_jog_dead_man_stops_without_refresh(tmp_path: Path) -> None:
         assert moved < 0.5 * (released - pressed + 0.3) + 0.01  # never beyond the lease at jog speed
         assert stopped_at - released < 0.3 + 0.6 + 0.3  # lease + stop ramp (+ scheduling)
         assert executor.status().fault is None
+        # The jog's own end (Jog.until_s) stops it even while it is refreshed: 1 s of refreshes of a jog that
+        # ends after 0.25 s moves it as far as 0.25 s of jogging (~0.13 m, ramps included), not 1 s (~0.5 m).
+        start = executor.status().length_m
+        ends_s = agent.clock.now() + 0.25
+        for _ in range(10):
+            executor.jog(0.5, until_s=ends_s)
+            refresh_at = agent.clock.now() + 0.1
+            wait_for(lambda at=refresh_at: agent.clock.now() > at, 1.0, "refresh period")
+        wait_for(executor.settled, 2.0, "the jog's end")
+        assert 0.05 < executor.status().length_m - start < 0.25
 
 
 def test_black_box_records_the_session_rotated(tmp_path: Path) -> None:
