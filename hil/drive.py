@@ -16,13 +16,14 @@ Outgoing frames pass through the host's ``hil.faults.FrameFaults`` (drops, delay
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import can
@@ -31,6 +32,7 @@ import canopen
 from firmware_host import cia402 as od
 from firmware_host.cia402 import State
 from hil.faults import FrameFaults
+from hil.slcan_pty import SlcanPtyBus
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +88,8 @@ class EmulatedDrive:
         self._send = send
         self._od = canopen.import_od(str(eds_path), node_id)
         self._lock = threading.RLock()
+        self._depth = 0  # nesting of ``_locked``
+        self._outbox: list[can.Message] = []  # frames emitted under the lock, sent once it is released
         self._values: dict[tuple[int, int], int | str] = {}
         self.motor_counts = 0.0  # true shaft position
         self._offset_counts = 0.0  # reported position = motor + offset (encoder reference)
@@ -95,6 +99,27 @@ class EmulatedDrive:
         self.jammed = False  # shaft mechanically stuck (fault injection)
         self.fault_code = od.EMCY_NO_ERROR
         self._power_on(time.monotonic() if now_s is None else now_s)
+        self._flush()
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        """The drive's lock; the frames emitted meanwhile go out after the outermost release, so that no
+        other thread (the plant reading the shaft) waits on this drive while a frame is being written."""
+        with self._lock:
+            self._depth += 1
+            try:
+                yield
+            finally:
+                self._depth -= 1
+                outermost = self._depth == 0
+                frames, self._outbox = (self._outbox, []) if outermost else ([], self._outbox)
+        for frame in frames:
+            self._send(frame)
+
+    def _flush(self) -> None:
+        frames, self._outbox = self._outbox, []
+        for frame in frames:
+            self._send(frame)
 
     # --- power and NMT ------------------------------------------------------------------------
     def _power_on(self, now_s: float) -> None:
@@ -130,7 +155,7 @@ class EmulatedDrive:
 
     def power_cycle(self, now_s: float | None = None) -> None:
         """Switch the drive off and on: the encoder reference is lost, the shaft stays where it is."""
-        with self._lock:
+        with self._locked():
             self.velocity_counts_s = 0.0
             self.fault_code = od.EMCY_NO_ERROR
             self._power_on(time.monotonic() if now_s is None else now_s)
@@ -164,7 +189,7 @@ class EmulatedDrive:
 
     def read(self, index: int, subindex: int = 0) -> int | str:
         """Current value of an object (the drive's own view, for tests and the world)."""
-        with self._lock:
+        with self._locked():
             self._refresh_actuals()
             return self._values[(index, subindex)]
 
@@ -316,12 +341,12 @@ class EmulatedDrive:
 
     def inject_fault(self, code: int = od.EMCY_GENERIC) -> None:
         """An internal drive fault (over-temperature, overcurrent...)."""
-        with self._lock:
+        with self._locked():
             self._fault(code)
 
     def lose_position(self) -> None:
         """Encoder loses its reference: fault, position jumps to an arbitrary value, token cleared."""
-        with self._lock:
+        with self._locked():
             self._offset_counts += 123457.0
             self.homed = False
             self._values[(od.POSITION_REFERENCE_TOKEN, 0)] = 0
@@ -329,25 +354,25 @@ class EmulatedDrive:
 
     def jump_encoder(self, delta_counts: int) -> None:
         """The reported position jumps (a glitch the drive itself does not notice)."""
-        with self._lock:
+        with self._locked():
             self._offset_counts += delta_counts
 
     def set_jammed(self, jammed: bool) -> None:
         """Jam (True) or free the shaft: a jammed shaft does not move whatever the motor does."""
-        with self._lock:
+        with self._locked():
             self.jammed = jammed
 
     def set_sto(self, active: bool) -> None:
         """Open (True) or close the safe-torque-off chain."""
-        with self._lock:
+        with self._locked():
             self.sto_active = active
             if active and self._state not in (State.SWITCH_ON_DISABLED, State.FAULT):
                 self._fault(od.EMCY_STO)
 
     def set_load_torque(self, torque_permille: float) -> None:
-        """The torque the cable load puts on the motor, reported as torque actual while enabled."""
-        with self._lock:
-            self.load_torque_permille = round(torque_permille)
+        """The torque the cable load puts on the motor, reported as torque actual while enabled (one attribute
+        write: the plant sets it every step without taking the drive's lock)."""
+        self.load_torque_permille = round(torque_permille)
 
     # --- frames -------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, now_s: float) -> None:
@@ -356,7 +381,7 @@ class EmulatedDrive:
             return
         cob = msg.arbitration_id
         data = bytes(msg.data)
-        with self._lock:
+        with self._locked():
             self._advance(now_s)
             if cob == 0x000 and len(data) >= 2 and data[1] in (0, self.node_id):
                 self._nmt_command(data[0], now_s)
@@ -373,7 +398,7 @@ class EmulatedDrive:
                 self._on_rpdo(cob, data, now_s)
 
     def _emit(self, cob: int, data: bytes) -> None:
-        self._send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+        self._outbox.append(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
 
     def _emcy(self, code: int) -> None:
         register = 1 if code else 0
@@ -495,7 +520,7 @@ class EmulatedDrive:
     # --- time ---------------------------------------------------------------------------------
     def tick(self, now_s: float) -> None:
         """Advance time: heartbeat, consumer timeout, motion outside CSP (homing, stops, load drop)."""
-        with self._lock:
+        with self._locked():
             self._advance(now_s)
             dt = min(max(now_s - self._last_tick_s, 0.0), 0.05)
             self._last_tick_s = now_s
@@ -505,14 +530,15 @@ class EmulatedDrive:
 
     @property
     def moving_freely(self) -> bool:
-        """The shaft may move outside CSP (homing, a stop ramp, a load on a released brake): it needs fine ticks."""
-        with self._lock:
-            s = self._state
-            if s in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
-                return True
-            if s is State.OPERATION_ENABLED:
-                return self._homing is not None and not self._homing.done
-            return self.load_torque_permille != 0 and not self.brake_engaged
+        """The shaft may move outside CSP (homing, a stop ramp, a load on a released brake): it needs fine ticks.
+        Read without the lock by the host thread that alone changes the state."""
+        s = self._state
+        if s in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
+            return True
+        if s is State.OPERATION_ENABLED:
+            homing = self._homing
+            return homing is not None and not homing.done
+        return self.load_torque_permille != 0 and not self.brake_engaged
 
     def _heartbeat(self, now_s: float) -> None:
         period_ms = int(self._values[(od.PRODUCER_HEARTBEAT, 0)])
@@ -575,7 +601,7 @@ class EmulatedDrive:
 
     def shaft_counts(self, now_s: float) -> float:
         """The true shaft position (``motor_counts``) at ``now_s``, part way along an interpolation segment."""
-        with self._lock:
+        with self._locked():
             until_s = min(now_s, self._segment_end_s)
             if until_s <= self._moved_s or not self._csp_active():
                 return self.motor_counts
@@ -696,6 +722,8 @@ class DriveHost:
         self.bus = bus
         self.faults = faults or FrameFaults()
         self.drives: dict[int, EmulatedDrive] = {}
+        # What the drives answer to one frame (a SYNC's TPDOs) goes out in one write where the bus can.
+        self._batch = bus.batch if isinstance(bus, SlcanPtyBus) else contextlib.nullcontext
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -735,17 +763,17 @@ class DriveHost:
                 time.sleep(self.TICK_S)
                 continue
             now_s = time.monotonic()
-            if msg is not None and not self.faults.deaf:
-                for drive in list(self.drives.values()):
-                    drive.on_frame(msg, now_s)
-                next_tick_s = min(next_tick_s, now_s + self._tick_s())  # a frame may have started a free motion
-            for frame in self.faults.due(now_s):
-                self.bus.send(frame)
-            if msg is not None and now_s < next_tick_s:
-                continue
-            for drive in list(self.drives.values()):
-                drive.tick(now_s)
-            next_tick_s = now_s + self._tick_s()
+            with self._batch():
+                if msg is not None and not self.faults.deaf:
+                    for drive in list(self.drives.values()):
+                        drive.on_frame(msg, now_s)
+                    next_tick_s = min(next_tick_s, now_s + self._tick_s())  # a frame may start a free motion
+                for frame in self.faults.due(now_s):
+                    self.bus.send(frame)
+                if msg is None or now_s >= next_tick_s:
+                    for drive in list(self.drives.values()):
+                        drive.tick(now_s)
+                    next_tick_s = now_s + self._tick_s()
 
     def stop(self) -> None:
         """Stop the thread and shut the bus down."""

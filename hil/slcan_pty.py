@@ -5,7 +5,8 @@ follower path with python-can's ``slcan`` interface exactly like a USB adapter, 
 and produces the ASCII protocol on the leader side: ``t``/``T``/``r``/``R`` frames, ``O``/``C``/``S<n>``
 and version queries, each command answered with ``\\r`` (``\\a`` for an unknown one). Frames reach the
 agent only while the channel is open (``O``); when nobody reads the pty, frames are dropped instead of
-blocking the world.
+blocking the world. Frames sent within ``batch()`` go out in one write, as an adapter's USB packet carries
+several (the agent wakes once for a SYNC's TPDOs).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import select
 import threading
 import tty
 from collections import deque
+from collections.abc import Iterator
 
 import can
 
@@ -41,7 +43,21 @@ class SlcanPtyBus(can.BusABC):
         self._buffer = b""
         self._pending: deque[can.Message] = deque()
         self._write_lock = threading.Lock()
+        self._batched: list[bytes] | None = None  # frames held back by ``batch``
         super().__init__(channel=channel, **kwargs)
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """Hold back the frames sent meanwhile (from any thread) and write them at once at the end."""
+        with self._write_lock:
+            self._batched = []
+        try:
+            yield
+        finally:
+            with self._write_lock:
+                data, self._batched = b"".join(self._batched or ()), None
+            if data:
+                self._write(data)
 
     def _write(self, data: bytes) -> None:
         with self._write_lock:
@@ -57,7 +73,12 @@ class SlcanPtyBus(can.BusABC):
         ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
         kind = ("R" if msg.is_extended_id else "r") if msg.is_remote_frame else ("T" if msg.is_extended_id else "t")
         data = "" if msg.is_remote_frame else bytes(msg.data).hex().upper()
-        self._write(f"{kind}{ident}{msg.dlc}{data}\r".encode())
+        line = f"{kind}{ident}{msg.dlc}{data}\r".encode()
+        with self._write_lock:
+            if self._batched is not None:
+                self._batched.append(line)
+                return
+        self._write(line)
 
     def _handle(self, command: bytes) -> can.Message | None:
         if not command:
