@@ -5,6 +5,7 @@ from __future__ import annotations
 import concurrent.futures
 import itertools
 import os
+import select
 import time
 from collections.abc import Iterator
 
@@ -228,9 +229,33 @@ def test_slcan_adapter_parses_a_burst_and_rings_on_malformed_frames() -> None:
             (0x123, False, False, b"\xaa\xbb"), (0x1ABCDE0F, True, False, b""), (0x701, False, True, b"")]
         assert bus.recv(0.05) is None
         replies = b""
-        while replies.count(b"\a") < 3:
-            replies += wait_for(lambda: os.read(port, 64), 2.0, "the adapter's replies")
+        while replies.count(b"\a") < 3 and (more := _read_port(port, 2.0)):
+            replies += more
         assert replies == b"\r\a\a\a"  # O acknowledged, three malformed frames refused
+    finally:
+        os.close(port)
+        bus.shutdown()
+
+
+def _read_port(port: int, timeout_s: float) -> bytes:
+    """What the adapter wrote to the agent's end within ``timeout_s`` (b"" for nothing)."""
+    readable, _, _ = select.select([port], [], [], timeout_s)
+    return os.read(port, 256) if readable else b""
+
+
+def test_slcan_adapter_writes_a_batch_at_once() -> None:
+    bus = SlcanPtyBus()
+    port = os.open(bus.port_path, os.O_RDWR | os.O_NOCTTY)
+    try:
+        os.write(port, b"O\r")
+        wait_for(lambda: bus.recv(0.05) is None and bus.is_open, 2.0, "channel open")
+        assert _read_port(port, 2.0) == b"\r"
+        frames = [can.Message(arbitration_id=0x181 + n, data=bytes([n] * 8), is_extended_id=False) for n in range(2)]
+        with bus.batch():
+            for frame in frames:
+                bus.send(frame)
+            assert _read_port(port, 0.1) == b""  # held back until the batch ends
+        assert _read_port(port, 2.0) == b"t18180000000000000000\rt18280101010101010101\r"  # one read: both
     finally:
         os.close(port)
         bus.shutdown()
