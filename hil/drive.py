@@ -91,6 +91,7 @@ class EmulatedDrive:
         self._depth = 0  # nesting of ``_locked``
         self._outbox: list[can.Message] = []  # frames emitted under the lock, sent once it is released
         self._values: dict[tuple[int, int], int | str] = {}
+        self._vars: dict[tuple[int, int], canopen.objectdictionary.ODVariable] = {}  # the OD's, looked up once
         self.motor_counts = 0.0  # true shaft position
         self._offset_counts = 0.0  # reported position = motor + offset (encoder reference)
         self.velocity_counts_s = 0.0
@@ -176,6 +177,12 @@ class EmulatedDrive:
 
     # --- object access ------------------------------------------------------------------------
     def _var(self, index: int, subindex: int) -> canopen.objectdictionary.ODVariable:
+        var = self._vars.get((index, subindex))
+        if var is None:
+            var = self._vars[(index, subindex)] = self._lookup_var(index, subindex)
+        return var
+
+    def _lookup_var(self, index: int, subindex: int) -> canopen.objectdictionary.ODVariable:
         if index not in self._od:
             raise _SdoAbort(SDO_ABORT_NO_OBJECT)
         obj = self._od[index]
@@ -193,9 +200,10 @@ class EmulatedDrive:
             self._refresh_actuals()
             return self._values[(index, subindex)]
 
-    def _read_bytes(self, index: int, subindex: int) -> bytes:
+    def _read_bytes(self, index: int, subindex: int, refresh: bool = True) -> bytes:
         var = self._var(index, subindex)
-        self._refresh_actuals()
+        if refresh:
+            self._refresh_actuals()
         return var.encode_raw(self._values[(index, subindex)])
 
     def _write_bytes(self, index: int, subindex: int, data: bytes, now_s: float) -> None:
@@ -440,7 +448,7 @@ class EmulatedDrive:
             payload = b""
             for sub in range(1, int(self._values[(od.TPDO_MAP + n, 0)]) + 1):
                 entry = int(self._values[(od.TPDO_MAP + n, sub)])
-                payload += self._read_bytes(entry >> 16, (entry >> 8) & 0xFF)
+                payload += self._read_bytes(entry >> 16, (entry >> 8) & 0xFF, refresh=False)  # refreshed above
             self._emit(cob_id & 0x7FF, payload)
 
     @property
