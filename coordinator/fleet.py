@@ -216,6 +216,17 @@ class FleetLink:
             self._estimates[truck] = (now, estimate)
         return estimate
 
+    def reported_authority_s(self, truck: str, move_id: str) -> float | None:
+        """The authority T_a that ``truck`` last reported holding for ``move_id`` (the earliest of its winches',
+        coordinator clock), None if its latest telemetry shows none for that move or its clock is unknown."""
+        with self._lock:
+            telemetry = self._trucks[truck].telemetry
+        estimate = self.clock_estimate(truck)
+        if telemetry is None or estimate is None or telemetry.move_id != move_id:
+            return None
+        held = [winch.authority_until_s for winch in telemetry.winches if winch.authority_until_s is not None]
+        return estimate.to_coordinator_s(min(held)) if held else None
+
     def to_truck_s(self, truck: str, t_s: float) -> float:
         """Coordinator-clock time ``t_s`` in ``truck``'s clock; RuntimeError if its clock is not synchronised."""
         estimate = self.clock_estimate(truck)

@@ -9,7 +9,10 @@ The protocol's semantics (``firmware_host.playback`` implements the truck side):
   every truck.
 - Every ``authority_period_s`` while the fleet is healthy: stream further chunks so that the samples
   always reach past ``T_a + ramp_s / 2``, then extend T_a to ``min(now + horizon_s,
-  latest_authority_s(streamed end, ramp_s))``, the same coordinator instant for every truck.
+  latest_authority_s(streamed end, ramp_s))``, the same coordinator instant for every truck, but only once
+  every truck's telemetry shows it holds the previous T_a. So no truck is ever more than one grant ahead of
+  another, and one that drops off the link (it stops confirming) holds the same T_a as the others in all
+  but the rare case of a grant lost in flight: they all ramp from that instant, on the path.
 - A truck extends T_a only while it has not passed it (past it, its ramp is irrevocable). So the runner
   never extends an authority that is within ``extend_guard_s`` of lapsing: a late coordinator lets
   every truck ramp from the same T_a instead of extending some of them.
@@ -65,6 +68,7 @@ class MotionConfig:
     arrival_tolerance_m: float = 0.02
     settle_timeout_s: float = 2.0
     finish_margin_s: float = 0.05  # past T_a + ramp_s: clock error and a control cycle
+    confirm_tolerance_s: float = 0.01  # a truck's reported T_a this close to the granted one confirms it
 
     def __post_init__(self) -> None:
         if not 0 < self.start_margin_s < self.lead_s < self.authority_horizon_s:
@@ -236,6 +240,14 @@ class MoveRunner:
         move.authority_s = until_s
         self._last_grant_s = now_s
 
+    def _unconfirmed(self, move: Move) -> list[str]:
+        """The trucks of ``move`` whose telemetry does not yet show the last T_a granted."""
+        if move.authority_s is None:
+            return []
+        floor_s = move.authority_s - self.config.confirm_tolerance_s
+        return [truck for truck in move.trucks
+                if (held_s := self.fleet.reported_authority_s(truck, move.move_id)) is None or held_s < floor_s]
+
     def _send_authority(self, move: Move, until_s: float) -> list[str]:
         """Authority(until_s in each truck's clock) to every truck of the move; the trucks it could not reach."""
         unreachable = []
@@ -263,8 +275,11 @@ class MoveRunner:
                 elif move.fully_granted():
                     pass  # authority reaches the end of the samples: the trucks finish at rest, nothing to renew
                 elif move.authority_s is not None and now >= move.authority_s - self.config.extend_guard_s:
-                    self._end(move, STOPPING, "authority lapsed before it could be extended (coordinator late)", now)
-                elif now - self._last_grant_s >= self.config.authority_period_s:
+                    unconfirmed = self._unconfirmed(move)
+                    why = (f"truck {', '.join(unconfirmed)} did not confirm it" if unconfirmed
+                           else "coordinator late")
+                    self._end(move, STOPPING, f"authority lapsed before it could be extended ({why})", now)
+                elif now - self._last_grant_s >= self.config.authority_period_s and not self._unconfirmed(move):
                     try:
                         self._stream(move, now + self.config.authority_horizon_s)
                         self._grant(move, now)

@@ -341,13 +341,9 @@ class Coordinator:
         for view in self.fleet.views():
             heard = view.present and view.telemetry_age_s is not None \
                 and view.telemetry_age_s <= self.config.fleet.telemetry_max_age_s
-            telemetry, estimate = view.telemetry, self.fleet.clock_estimate(view.name)
-            if (heard or view.name not in move.trucks or telemetry is None or estimate is None
-                    or telemetry.move_id != move.move_id):
-                continue
-            reported.extend(estimate.to_coordinator_s(winch.authority_until_s) for winch in telemetry.winches
-                            if winch.authority_until_s is not None)
-        return min(reported, default=None)
+            if not heard and view.name in move.trucks:
+                reported.append(self.fleet.reported_authority_s(view.name, move.move_id))
+        return min((t for t in reported if t is not None), default=None)
 
     def _supervise(self) -> None:
         while not self._stopping.wait(self.config.supervise_period_s):

@@ -131,6 +131,8 @@ class TruckPeer:
         self.max_speed_mps = 3.0  # advertised in Presence
         self.frozen = threading.Event()  # set: publish nothing (a hung agent whose session stays up)
         self.reported_authority_s: float | None = None  # truck clock, in the latest telemetry published
+        self._granted: tuple[str, float] | None = None  # (move_id, until_s) of the last Authority, not following
+        self.confirming = True  # False: telemetry keeps showing the authority held until then (not following)
         pairs = [index for index, pair in enumerate(robot.pairs) if pair.truck == truck]
         lengths = inverse_kinematics(robot, np.array(position_m))[0]
         tensions = cable_tensions(robot, np.array(position_m)).pair_tension_n[0]
@@ -164,6 +166,8 @@ class TruckPeer:
                 self.received.append(Received(arrived_s, verdict.message))
                 if self.follow:
                     self._play(body, arrived_s)
+                elif isinstance(body, p.Authority) and self.confirming:  # reported as a truck reports it
+                    self._granted = (body.move_id, body.until_s)
 
     def _play(self, body: object, now_s: float) -> None:
         try:
@@ -191,6 +195,8 @@ class TruckPeer:
             playback = self.playbacks.get(name)
             setpoint = playback.sample(self.clock.now()) if playback is not None else None
             authority_s = playback.authority_until_s if playback is not None else None
+            if not self.follow and self._granted is not None:
+                authority_s = self._granted[1]
         if setpoint is None:
             return length, 0.0, authority_s
         self.winches[name] = (setpoint.length_m, self.winches[name][1])
@@ -222,6 +228,8 @@ class TruckPeer:
                                                 "operation_enabled", self.homed, authority_until_s=authority_s))
             with self._lock:
                 move_id = next((playback.move_id for playback in self.playbacks.values()), "")
+                if not self.follow and self._granted is not None:
+                    move_id = self._granted[0]
             self._put("telemetry", p.Telemetry(self.truck, winches, move_id, robot_hash=self.robot_hash))
             self.reported_authority_s = winches[0].authority_until_s if winches else None
             if self.clock.now() >= next_presence_s:

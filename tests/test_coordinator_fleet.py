@@ -19,6 +19,7 @@ from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer
 from coordinator.audit import read_audit_log
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
+from coordinator.motion import MotionConfig
 from coordinator.robot import load_robot
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import protocol as p
@@ -355,3 +356,21 @@ def test_an_unheard_truck_ramps_from_its_own_authority_and_the_others_join_it(fo
         else:  # already (nearly) due: as soon as possible, never before it
             assert reported_s - 3e-3 <= until_s <= arrived_s + stop_lead_s + 3e-3, (name, until_s, reported_s)
     assert "truck t2: telemetry" in rig.status()["move"]["reason"]
+
+
+@pytest.mark.timeout(90)
+def test_authority_is_extended_only_once_every_truck_confirmed_it(rig: Rig):
+    """A truck whose telemetry stops confirming its authority (a link dropping its reports) gets no further
+    extension, nor does any other: they all ramp from the one T_a, at most one grant beyond its last report."""
+    rig.wait_ready()
+    move = rig.start_move((1.5, 0.0, 3.0))
+    quiet = rig.peers["t2"]
+    quiet.confirming = False
+    confirmed_s = coordinator_instant(quiet, max(r.body.until_s for r in quiet.commands(p.Authority, move.move_id)))
+    state = wait_for(lambda: (m := rig.status()["move"])["state"] in ("stopping", "stopped") and m, 10.0,
+                     "the move to lapse")
+    assert "authority lapsed" in state["reason"] and "truck t2 did not confirm it" in state["reason"], state
+    last = {name: coordinator_instant(peer, max(r.body.until_s for r in peer.commands(p.Authority, move.move_id)))
+            for name, peer in rig.peers.items()}
+    assert max(last.values()) - min(last.values()) < SAME_INSTANT_S  # one T_a for every truck
+    assert last["t2"] - confirmed_s <= MotionConfig.authority_period_s + 0.05  # at most one grant beyond
