@@ -6,7 +6,8 @@ period error (|measured period - nominal|), missed cycles, the worst stall, CAN 
 the bus load they mean at 1 Mbit/s. virtual: agent and drive share one process (and its GIL); slcan:
 the drive runs in the HIL world process behind a pseudo-terminal, as behind a USB-CAN adapter.
 Goal: 250 Hz in-process with p99 period error < 1 ms and < 0.1 % missed cycles. With
---realtime-priority the whole benchmark (emulated drives and world process included) runs SCHED_FIFO.
+--realtime-priority the whole benchmark (emulated drives and world process included) runs SCHED_FIFO;
+without it only the slcan world process does (``hil.world``'s default, its drives stand for hardware).
 
     python -m benchmarks.bench_cycle [--duration S] [--rates 100 250 500] [--transports virtual slcan]
                                      [--realtime-priority N]
