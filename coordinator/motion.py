@@ -44,7 +44,7 @@ import numpy as np
 from coordinator.errors import InputError, Refusal
 from coordinator.fleet import FleetLink
 from coordinator.planner import CablePlan, plan_chunks
-from firmware_host.protocol import Authority, Jog, SetModel, Stop, TrajectoryChunk
+from firmware_host.protocol import STOP_LEAD_S, Authority, Jog, SetModel, Stop, TrajectoryChunk
 from firmware_host.timescale import latest_authority_s, ramp_extent_s
 
 log = logging.getLogger(__name__)
@@ -62,7 +62,7 @@ class MotionConfig:
     authority_horizon_s: float = 0.5
     authority_period_s: float = 0.1
     extend_guard_s: float = 0.03  # an authority closer than this to lapsing is not extended
-    stop_lead_s: float = 0.05  # a pulled-in authority ends this long after now
+    stop_lead_s: float = STOP_LEAD_S  # a pulled-in authority ends this long after now
     stream_ahead_s: float = 1.0  # samples streamed beyond what the authority needs
     samples_per_chunk: int = 50
     arrival_tolerance_m: float = 0.02

@@ -12,7 +12,10 @@
   executors: trajectory chunks become a ``TrajectoryPlayback`` per winch, ``Authority`` grants,
   extends or pulls in its authority, ``Stop`` ends it now, ``EStop`` ends it and latches until
   ``Reset``, ``Jog``, ``JogBy`` (an incremental jog, the tether's lower and raise), ``Hold`` and ``Home``
-  act on one winch; an ``EStop`` also holds every tether winch (docs/tether.md).
+  act on one winch; an ``EStop`` also holds every tether winch (docs/tether.md);
+- a liveliness subscriber on the coordinator's token: when it vanishes (the coordinator died, or this
+  truck's connection to it closed) every running authority is pulled in to ``STOP_LEAD_S`` from now, as
+  the coordinator does for the other trucks when this one's token vanishes.
 """
 
 from __future__ import annotations
@@ -79,10 +82,27 @@ class TruckFleetLink:
                                                         self.outbox))
         self._declared.append(self.session.declare_subscriber(self._keys["command"], self._on_command))
         self._declared.append(self.session.liveliness().declare_token(self._keys["presence"]))
+        self._declared.append(self.session.liveliness().declare_subscriber(
+            p.coordinator_presence_key(self.site), self._on_coordinator_presence, history=True))  # a DELETE
+        # is only delivered for a token this subscriber saw declared: ``history`` shows it one already there
         self._publish_presence()
         self._thread.start()
         if self.agent.config.gnss is not None:
             self._gnss_thread.start()
+
+    def _on_coordinator_presence(self, sample: zenoh.Sample) -> None:
+        """The coordinator's token vanished: it died, or this truck's link to it closed (its connection
+        went, so the coordinator sees this truck's token vanish and pulls the others in now). Pull in
+        too, to the same lead: every truck ramps from about the same instant and stays on the path."""
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        now_s = self.clock.now()
+        with self._lock:
+            playbacks = list(self.playbacks.values())
+        running = [playback.pull_in(now_s + p.STOP_LEAD_S, now_s) for playback in playbacks]
+        if any(running):
+            log.warning("truck %s: coordinator lost (its liveliness token vanished): authority pulled in to "
+                        "%.0f ms from now", self.truck, p.STOP_LEAD_S * 1e3)
 
     def stop_motion(self, timeout_s: float = 10.0) -> bool:
         """End every move's authority now and wait until each winch rests on its path (True if it did)."""

@@ -83,6 +83,15 @@ class TrajectoryPlayback:
             else:
                 self._authority_s, self._ramp_s = max(until_s, now_s), ramp_s
 
+    def pull_in(self, until_s: float, now_s: float) -> bool:
+        """End authority at ``until_s`` if that is sooner (never before now; nothing once the ramp began).
+        True if the authority was still running (whether or not it moved)."""
+        with self._lock:
+            if self._authority_s is None or now_s >= self._authority_s:
+                return False
+            self._authority_s = max(min(until_s, self._authority_s), now_s)
+            return True
+
     def stop(self, now_s: float) -> None:
         """End authority now (local stop on the path; the fleet's stop is a pulled-in grant)."""
         with self._lock:

@@ -45,6 +45,10 @@ from firmware_host.timescale import ramp_extent_s as ramp_extent_s
 PROTOCOL_VERSION = 1
 MAC_DOMAIN = b"RDCR-MAC-1\x00"
 DEFAULT_WINDOW_S = 2.0
+# A pull-in ends authority this long after it is decided: the coordinator's of the trucks it can reach, and
+# a truck's own when its link to the coordinator closes (the coordinator pulls the others in at the same
+# moment, seeing that truck's token vanish), so both sides ramp from about the same instant.
+STOP_LEAD_S = 0.05
 DEFAULT_HEARTBEAT_PERIOD_S = 0.5
 MAX_CHUNK_SAMPLES = 10_000
 _RETIRED_EPOCHS_KEPT = 16

@@ -232,11 +232,13 @@ class TestSharedFleet:
             end = run.wait_end(move, timeout_s=15.0)
             assert end["state"] == "stopped", end
             rest = run.wait_rest()
-            # The lost truck stopped too: its drive holds, and the platform is on the line, short of the target.
+            # The lost truck stopped too: its drive holds, and the platform is on the line, short of the target:
+            # a cut closes the connections, so both ends pull in at once (the truck seeing the coordinator's
+            # token vanish); a frozen truck stops confirming its authority, so no one is extended past it.
             counts = drive_counts(run, truck)
             assert_still(run, rest, 0.5)
             assert abs(drive_counts(run, truck) - counts) < 10
-            assert run.deviation(move).max_m < LOST_TRUCK_PATH_M
+            assert run.deviation(move).max_m < ON_PATH_M
             assert 0.1 < run.along_fraction(move, rest) < 0.95
         finally:
             proxy.restore()

@@ -127,3 +127,14 @@ def test_beyond_the_streamed_samples_there_is_no_setpoint():
     playback.grant(until_s=110.0, ramp_s=0.6, now_s=99.9)
     assert playback.sample(100.5) is not None
     assert playback.sample(101.5) is None
+
+
+def test_a_local_pull_in_only_shortens_a_running_authority():
+    playback, _ = _playback(100.0, 30.0, 2.0)
+    assert not playback.pull_in(100.5, now_s=99.0)  # no authority yet: nothing to pull in
+    playback.grant(until_s=101.0, ramp_s=0.6, now_s=99.9)
+    assert playback.pull_in(102.0, now_s=100.0) and playback.authority_until_s == 101.0  # never extends
+    assert playback.pull_in(100.4, now_s=100.2) and playback.authority_until_s == 100.4
+    assert playback.pull_in(99.0, now_s=100.3) and playback.authority_until_s == 100.3  # never before now
+    assert not playback.pull_in(100.35, now_s=100.5)  # the ramp began: irrevocable
+    assert playback.authority_until_s == 100.3
