@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
+import faulthandler
 import json
 import logging
 import os
@@ -40,6 +41,7 @@ log = logging.getLogger(__name__)
 DEFAULT_CONFIG = "/etc/rdcr/truck.toml"
 DEFAULT_KEYS = "/etc/rdcr/site-keys.toml"
 EXIT_BUS_LOST = 4
+SHUTDOWN_LIMIT_S = 10.0  # a shutdown still running after this dumps every thread's stack and exits 1
 
 
 class BusLost(RuntimeError):
@@ -202,7 +204,8 @@ def main(argv: list[str] | None = None) -> None:
 
     Exit codes: 0 stopped (SIGTERM, --duration), drives braked and disabled; 2 bad truck file, key file or
     Zenoh setting, or bus unavailable at start; 3 a drive failed at start; 4 (EXIT_BUS_LOST) the CAN bus was
-    gone at shutdown, drives possibly left to their heartbeat consumer. Errors are one line on stderr.
+    gone at shutdown, drives possibly left to their heartbeat consumer; 1 a shutdown that hung past
+    SHUTDOWN_LIMIT_S (every thread's stack is in the log). Errors are one line on stderr.
     """
     parser = argparse.ArgumentParser(prog="rdcr-agent", description=main.__doc__)
     parser.add_argument("--config", default=os.environ.get("RDCR_TRUCK_CONFIG", DEFAULT_CONFIG),
@@ -271,6 +274,9 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         pass
     finally:
+        # A shutdown that hangs (a dead bus or peer in the middle of a call) must not keep the service up:
+        # past SHUTDOWN_LIMIT_S every thread's stack goes to the log and the process exits 1.
+        faulthandler.dump_traceback_later(SHUTDOWN_LIMIT_S, exit=True)
         notifier.stopping("stopping: motion to rest on the path, brakes on, drives off")
         if link is not None:
             link.stop_motion()

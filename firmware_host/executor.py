@@ -106,6 +106,7 @@ class WinchExecutor:
         self._homing_success = False
         self._unhomed_anchor_m: float | None = None
         self._brake_retries = 0  # unconfirmed brake engagements in a row (logged at 1, 2, 4, 8, ...)
+        self._logged_job_error: str | None = None  # the last SDO job error logged
         lim = self.winch.limits
         self._ramp_limits = RampLimits(lim.max_speed_mps, lim.max_accel_mps2, lim.max_jerk_mps3)
 
@@ -394,7 +395,11 @@ class WinchExecutor:
         error = job.exception()
         if error is not None:
             self._error = str(error)
-            log.error("winch %s: %s", self.winch.name, error)
+            if self._error != self._logged_job_error:  # a retried job failing alike (a dead bus) is logged once
+                log.error("winch %s: %s", self.winch.name, error)
+            self._logged_job_error = self._error
+        else:
+            self._logged_job_error = None
         return error is None
 
     def _step(self, fb: Feedback, state: State | None, t_s: float, period_s: float) -> tuple[int, int]:

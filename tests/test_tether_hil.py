@@ -230,6 +230,17 @@ def _assert_tether_still(fleet: HilFleet, window_s: float = 1.0) -> float:
     return first
 
 
+def _start_move_with_the_tether_still(client: CoordinatorClient, request: p.MoveRequest) -> p.OperatorReply:
+    """``start_move``, again while the refusal is the tether's drive still settling (a few mm/s for a moment
+    after a raise when the loaded world stalls): that refusal is right, and not what these tests are about."""
+    for _ in range(3):
+        reply = start_move(client, request)
+        if reply.ok or "tether ee/tether is moving" not in reply.message:
+            return reply
+        wait_status(client, lambda data: abs(data["tether"]["rate_mps"]) < 1e-3, 10.0, "the tether at rest")
+    return reply
+
+
 @pytest.mark.timeout(120)
 def test_estop_holds_the_tether_and_moves_carry_the_payload_until_a_tether_fault(fleet):
     fleet, client = fleet
@@ -251,12 +262,12 @@ def test_estop_holds_the_tether_and_moves_carry_the_payload_until_a_tether_fault
     assert hanging["tether"]["platform_mass_kg"] == pytest.approx(ROBOT_MASS_KG + DEFAULT_DAUGHTER_MASS_KG, abs=1.0)
 
     # A move with the daughter hanging: planned with the payload, played by the trucks on the robot file's model.
-    there = start_move(client, p.MoveRequest((0.3, 0.0, 1.1), speed_mps=0.2))
+    there = _start_move_with_the_tether_still(client, p.MoveRequest((0.3, 0.0, 1.1), speed_mps=0.2))
     assert there.ok, there.message
     assert wait_move_end(client, there.move_id, 30.0)["state"] == "done"
     assert _tether(client)["carrying"]
     # A fault of the tether winch while a move runs stops the move (a caught daughter, a failing brake).
-    back = start_move(client, p.MoveRequest(START_M, speed_mps=0.1))
+    back = _start_move_with_the_tether_still(client, p.MoveRequest(START_M, speed_mps=0.1))
     assert back.ok, back.message
     wait_status(client, lambda data: data["move"]["state"] == "running" and data["move"]["progress"] > 0.2, 20.0,
                 "the move back under way", period_s=0.02)
