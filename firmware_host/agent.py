@@ -42,6 +42,7 @@ DEFAULT_CONFIG = "/etc/rdcr/truck.toml"
 DEFAULT_KEYS = "/etc/rdcr/site-keys.toml"
 EXIT_BUS_LOST = 4
 SHUTDOWN_LIMIT_S = 10.0  # a shutdown still running after this dumps every thread's stack and exits 1
+LINK_CLOSE_LIMIT_S = 3.0  # the fleet link's close may take this long before the drives are closed anyway
 
 
 class BusLost(RuntimeError):
@@ -184,6 +185,16 @@ class TruckAgent:
             raise BusLost(message)
 
 
+def _close_within(close: Callable[[], None], limit_s: float, what: str) -> None:
+    """Run ``close`` for at most ``limit_s`` (a Zenoh session whose router died mid-handshake can hang in
+    its close): the drives are closed next whatever it does."""
+    closer = threading.Thread(target=close, name="rdcr-close", daemon=True)
+    closer.start()
+    closer.join(limit_s)
+    if closer.is_alive():
+        log.error("%s: close still running after %.0f s; going on to brake and disable the drives", what, limit_s)
+
+
 def status_json(agent: TruckAgent) -> str:
     """One JSON line of the truck's status."""
     return json.dumps({"truck": agent.config.truck_id, "t_s": round(agent.clock.now(), 3),
@@ -280,7 +291,7 @@ def main(argv: list[str] | None = None) -> None:
         notifier.stopping("stopping: motion to rest on the path, brakes on, drives off")
         if link is not None:
             link.stop_motion()
-            link.close()
+            _close_within(link.close, LINK_CLOSE_LIMIT_S, f"truck {agent.config.truck_id}: fleet link")
         try:
             agent.close()
         except BusLost as error:
