@@ -18,6 +18,8 @@ of the placement that the search (``coordinator.deployment_search``) optimises.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -27,7 +29,7 @@ from coordinator.errors import InputError
 from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import Pair, Robot, parse_robot, robot_to_dict
 from coordinator.site import distance_to_polygon_m, polygon_area_m2, polygon_contains, validate_polygon
-from coordinator.statics import Wrench, cable_tensions
+from coordinator.statics import Wrench, _redundant_distribution, cable_tensions
 from coordinator.workspace import Condition, equilibrium_condition, wrench_condition
 
 # Lengths enter the margin per this many metres (tensions per the platform's weight).
@@ -39,6 +41,12 @@ CHECK_SAMPLES = 900
 LIMIT_NAMES = ("slack cable (tension below minimum)", "tension above maximum", "cable too short", "cable too long")
 # The margin of a pose whose tensions are not finite (a singular layout): far outside.
 _UNSOLVABLE_MARGIN = -10.0
+# 4 pairs: the largest tension margin searched (newtons; statics' linear program caps it the same way) and
+# the poses whose null-space vertices are enumerated at once (bounds the (poses, triples, constraints) arrays).
+_MAX_MARGIN_N = 1e6
+_VERTEX_BLOCK_POSES = 256
+# Below this a 2x2 determinant of null-space components (each <= 1) is singular.
+_REGULAR_DET = 1e-12
 # How far the crew typically lands from a planned pole (the robot file's priors, for calibration);
 # a template's own sigmas take precedence.
 PLANNED_PRIOR_SIGMAS = {
@@ -308,6 +316,86 @@ def planned_robot(template: Robot, trucks_m: np.ndarray, pole_height_m: float, c
 # ----------------------------------------------------------------------------------------- coverage
 
 
+@functools.cache
+def _triples(count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Index arrays (T,) of every 3 of ``count`` constraints."""
+    return tuple(np.array(list(itertools.combinations(range(count), 3))).T)
+
+
+@functools.cache
+def _pairs(count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index arrays (P,) of every 2 of ``count`` constraints."""
+    return np.triu_indices(count, k=1)
+
+
+def _smallest_margin(g: np.ndarray, h: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """(M, T) smallest ``h_j - g_j lambda`` over the constraints j at each lambda (M, T, 2)."""
+    return np.min(h[:, None, :] - g[:, None, :, 0] * lam[..., 0, None] - g[:, None, :, 1] * lam[..., 1, None], axis=2)
+
+
+def _max_min_margin_tensions(tensions_n: np.ndarray, null_basis: np.ndarray, lower_n: np.ndarray,
+                             upper_n: np.ndarray) -> np.ndarray:
+    """(M, c) tensions ``t + N lambda`` with the largest smallest margin to [lower, upper] (capped at _MAX_MARGIN_N).
+
+    ``tensions_n`` (M, c) balance the wrench, ``null_basis`` (M, c, 2) spans the null space: statics'
+    per-pose linear program, max ``m`` s.t. ``m <= h_j - g_j lambda`` (every bound and the cap), for all
+    poses at once. Its dual's basic solutions are the triples of constraints whose ``g`` surround the
+    origin (barycentric weights y >= 0, from 2-D cross products), valued ``y . h``: the smallest such
+    value is the optimum. The lambdas reaching it form a polygon with a corner (N has rank 2, so no
+    line lies in it) where two constraint lines meet: of those meeting points the best is kept.
+    """
+    finite = np.isfinite(upper_n)
+    count = len(tensions_n)
+    g = np.concatenate([-null_basis, null_basis[:, finite], np.zeros((count, 1, 2))], axis=1)  # (M, J, 2)
+    h = np.concatenate([tensions_n - lower_n, (upper_n - tensions_n)[:, finite],
+                        np.full((count, 1), _MAX_MARGIN_N)], axis=1)  # (M, J)
+    a, b, c = _triples(g.shape[1])
+    ga, gb, gc = g[:, a], g[:, b], g[:, c]  # (M, T, 2)
+
+    def cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+
+    weights = (cross(gb, gc), cross(gc, ga), cross(ga, gb))  # barycentric weights of the origin, times their sum
+    total = sum(weights)
+    surrounds = np.abs(total) > _REGULAR_DET
+    for weight in weights:
+        surrounds &= weight * total >= -_REGULAR_DET
+    value = sum(w * h[:, k] for w, k in zip(weights, (a, b, c), strict=True)) / np.where(surrounds, total, 1.0)
+    optimum = np.min(np.where(surrounds, value, np.inf), axis=1)  # (M,)
+    # Often a segment: the two cables of a pair give parallel constraints, so the triple's own vertex may miss.
+    first, second = _pairs(g.shape[1])
+    level = h - optimum[:, None]
+    g1, g2, h1, h2 = g[:, first], g[:, second], level[:, first], level[:, second]
+    det = cross(g1, g2)
+    meets = np.abs(det) > _REGULAR_DET
+    det = np.where(meets, det, 1.0)
+    corners = np.stack([(h1 * g2[..., 1] - h2 * g1[..., 1]) / det, (g1[..., 0] * h2 - g2[..., 0] * h1) / det], axis=-1)
+    pick = np.argmax(np.where(meets, _smallest_margin(g, h, corners), -np.inf), axis=1)
+    lam = corners[np.arange(count), pick]
+    return tensions_n + np.einsum("mck,mk->mc", null_basis, lam)
+
+
+def placement_tensions_n(robot: Robot, points_m: np.ndarray, wrench: Wrench | None, bounds_n: np.ndarray) -> np.ndarray:
+    """(N, n, 2) cable tensions per point: ``statics.cable_tensions``' without a linear program per pose.
+
+    3 pairs: the unique solution. 4 pairs: the closed-form distribution where it fits the window, else
+    where the window can hold the pose the distribution with the largest smallest margin (statics
+    solves one linear program per such pose; here all are solved at once, same optimum), else the
+    closed form (outside: its margins are negative).
+    """
+    points = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    if robot.pair_count == 3:
+        return cable_tensions(robot, points, wrench, bounds_n).tension_n
+    lower, upper = np.repeat(bounds_n[:, 0], 2), np.repeat(bounds_n[:, 1], 2)
+    tensions, fits, feasible, matrix = _redundant_distribution(robot, points, wrench or Wrench(), bounds_n)
+    todo = np.flatnonzero(feasible & ~fits)
+    for start in range(0, len(todo), _VERTEX_BLOCK_POSES):
+        block = todo[start : start + _VERTEX_BLOCK_POSES]
+        null_basis = np.linalg.qr(matrix[block].transpose(0, 2, 1), mode="complete")[0][:, :, 6:]
+        tensions[block] = _max_min_margin_tensions(tensions[block], null_basis, lower, upper)
+    return tensions.reshape(len(points), robot.pair_count, 2)
+
+
 def limit_margins(request: DeploymentRequest, robot: Robot, points_m: np.ndarray) -> np.ndarray:
     """(N, 4) normalised margins to each limit in LIMIT_NAMES (>= 0 where that limit holds), under the
     request's workspace condition.
@@ -319,7 +407,7 @@ def limit_margins(request: DeploymentRequest, robot: Robot, points_m: np.ndarray
     window = condition.bounds_n
     margins = np.full((len(points_m), 4), np.inf)
     for wrench in (None, *condition.wrenches):
-        tension = cable_tensions(robot, points_m, wrench, window).tension_n  # (N, n, 2)
+        tension = placement_tensions_n(robot, points_m, wrench, window)  # (N, n, 2)
         slack = (tension - window[None, :, 0, None]).min(axis=(1, 2)) / robot.weight_n
         overload = (window[None, :, 1, None] - tension).min(axis=(1, 2)) / robot.weight_n
         margins[:, 0] = np.minimum(margins[:, 0], slack)
@@ -355,7 +443,7 @@ def evaluate_coverage(request: DeploymentRequest, robot: Robot, samples: Samples
     held = samples.area_m[covered]
     if len(held):
         max_length = float(inverse_kinematics(robot, held).max())
-        max_tension = float(cable_tensions(robot, held).tension_n.max())
+        max_tension = float(placement_tensions_n(robot, held, None, robot.tension_bounds_n()).max())
     else:
         max_length = max_tension = math.nan
     return Coverage(

@@ -14,14 +14,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.deployment import DeploymentRequest, NoParkZone, facing_angles_rad, signed_distance_m
+from coordinator.deployment import (
+    DeploymentRequest,
+    NoParkZone,
+    facing_angles_rad,
+    placement_tensions_n,
+    signed_distance_m,
+)
 from coordinator.deployment_report import sensitivity
 from coordinator.deployment_search import plan_deployment, rule_of_thumb_trucks_m
 from coordinator.errors import InputError, Refusal
 from coordinator.kinematics import inverse_kinematics
 from coordinator.robot import Robot
 from coordinator.site import load_site, polygon_contains
-from coordinator.statics import cable_tensions, equilibrium_feasible
+from coordinator.statics import Wrench, cable_tensions, equilibrium_feasible
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 FAST = {"optimiser_samples": 60, "check_samples": 250}
@@ -63,7 +69,7 @@ def _check_robot_file(plan, request: DeploymentRequest) -> None:
     for pair, truck in zip(robot.pairs, plan.placement.trucks_m, strict=True):
         np.testing.assert_allclose(pair.pulleys_m.mean(axis=0), [truck[0], truck[1], request.pole_height_m], atol=1e-9)
         np.testing.assert_allclose(pair.pulleys_m[1] - pair.pulleys_m[0], pair.attachments_m[1] - pair.attachments_m[0],
-                                   atol=1e-9)
+                                   atol=1e-6)  # the crossbar is exactly its length; the files round to 1e-6
         assert pair.pole is not None and pair.pole.base_m == pytest.approx((truck[0], truck[1], 0.0))
         assert pair.pole.top_height_m == request.pole_height_m
     distances = signed_distance_m(request.area_m, plan.placement.trucks_m)
@@ -157,6 +163,49 @@ def test_trucks_with_no_legal_spot_are_refused(paper_robot: Robot) -> None:
     everywhere = NoParkZone("flooded", np.array([[-500.0, -500.0], [500.0, -500.0], [500.0, 500.0], [-500.0, 500.0]]))
     with pytest.raises(Refusal, match="no parking spot"):
         plan_deployment(_request(area, paper_robot, no_park=(everywhere,)))
+
+
+# ----------------------------------------------------------------------------------------- four trucks
+
+
+@pytest.mark.parametrize(
+    ("bounds_n", "wrench"),
+    [
+        (None, None),  # the file's window
+        (np.array([[50.0, 1500.0]] * 4), Wrench((80.0, 30.0, 0.0))),  # a tighter window under wind
+        (np.array([[0.0, np.inf]] * 4), None),  # the static-equilibrium window (the margin's cap)
+    ],
+)
+def test_four_pair_tensions_have_the_linear_programs_smallest_margin(square_robot: Robot, bounds_n, wrench) -> None:
+    """The planner's batched 4-pair tensions reach the same smallest margin as statics' linear program per pose."""
+    rng = np.random.default_rng(3)
+    points = np.column_stack([rng.uniform(-30.0, 30.0, (600, 2)), rng.uniform(0.0, 9.0, 600)])
+    bounds = square_robot.tension_bounds_n() if bounds_n is None else bounds_n
+    reference = cable_tensions(square_robot, points, wrench, bounds)
+    batched = placement_tensions_n(square_robot, points, wrench, bounds)
+    lower, upper = bounds[None, :, 0, None], bounds[None, :, 1, None]
+
+    def smallest_margin_n(tensions_n: np.ndarray) -> np.ndarray:
+        return np.minimum(np.min(tensions_n - lower, axis=(1, 2)), np.min(upper - tensions_n, axis=(1, 2)))
+
+    held = reference.feasible
+    assert 50 < np.count_nonzero(held) < len(points)  # both kinds of points, and the linear program ran
+    np.testing.assert_allclose(np.minimum(smallest_margin_n(batched[held]), 1e6),
+                               np.minimum(smallest_margin_n(reference.tension_n[held]), 1e6), atol=1e-6)
+    np.testing.assert_allclose(batched[~held], reference.tension_n[~held])  # outside: the same closed form
+
+
+@pytest.mark.timeout(60)
+def test_four_truck_plan_covers_a_square_area(square_robot: Robot) -> None:
+    """Four trucks (8 cables, statically redundant): a plan in seconds that covers the area with its margin."""
+    area = np.array([[-10.0, -10.0], [10.0, -10.0], [10.0, 10.0], [-10.0, 10.0]])
+    request = _request(area, square_robot, margin_m=1.0)
+    plan = plan_deployment(request)
+    assert plan.covered and plan.coverage.fraction == 1.0
+    assert plan.rule_of_thumb is None  # not defined for four trucks
+    assert plan.coverage.max_length_m <= square_robot.pairs[0].max_length_m
+    _check_robot_file(plan, request)
+    assert np.all(_held(plan.placement.robot, _random_points_m(area, 400, 5.0)))
 
 
 # ----------------------------------------------------------------------------------------- tolerances
