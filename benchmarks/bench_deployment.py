@@ -3,10 +3,13 @@ against a brute-force global search run in the same process.
 
 Cases: the paper's symmetric case (search area = the rule of thumb's triangle of the 50 m truck triangle)
 without and with a 1 m margin, the shipped site files (paper, elongated, too large) and the paper case
-with a no-park zone over truck t3's natural spot. The baseline is scipy's differential evolution over
-free truck positions with the same constraints (coverage on the same samples, parking clearance),
-seeded, without the planner's seeds: the ratio says how much faster the planner is, the note how
-their perimeters compare.
+with a no-park zone over truck t3's natural spot; and four trucks (examples/square-4pair.toml, 8 cables:
+statically redundant) around a 20 m and a 30 m square. The 3-truck baseline is scipy's differential
+evolution over free truck positions with the same constraints (coverage on the same samples, parking
+clearance), seeded, without the planner's seeds: the ratio says how much faster the planner is, the note
+how their perimeters compare. The 4-truck baseline is the same planner with the tensions of
+``statics.cable_tensions`` (one linear program per sample the closed form cannot hold), the path before
+the batched max-min margin: the ratio is the speed-up, the note whether the plans agree.
 
     python -m benchmarks.bench_deployment [--no-baseline]
 """
@@ -16,11 +19,13 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 from scipy.optimize import NonlinearConstraint, differential_evolution
 
 from benchmarks.common import Row, format_table, write_results
+from coordinator import deployment
 from coordinator.deployment import (
     DeploymentRequest,
     NoParkZone,
@@ -34,10 +39,12 @@ from coordinator.deployment import (
 from coordinator.deployment_search import plan_deployment
 from coordinator.robot import Robot, load_robot
 from coordinator.site import load_site
+from coordinator.statics import Wrench, cable_tensions
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 GOAL_RATIO = 5.0
 BASELINE_CASES = ("paper, 1 m margin", "paper, no-park zone")
+LINEAR_PROGRAM_CASES = ("4 trucks, 20 m square",)
 
 
 def _request(area_m: np.ndarray, template: Robot, **options: object) -> DeploymentRequest:
@@ -45,7 +52,11 @@ def _request(area_m: np.ndarray, template: Robot, **options: object) -> Deployme
                              crossbar_length_m=2.0, **options)
 
 
-def cases(template: Robot) -> dict[str, DeploymentRequest]:
+def _square_m(side_m: float) -> np.ndarray:
+    return 0.5 * side_m * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+
+
+def cases(template: Robot, four_pair_template: Robot) -> dict[str, DeploymentRequest]:
     """The benchmark's planning requests by name."""
     trucks = template.pulleys_m.mean(axis=1)[:, :2]
     rule_triangle = (trucks + np.roll(trucks, -1, axis=0)) / 2
@@ -57,7 +68,23 @@ def cases(template: Robot) -> dict[str, DeploymentRequest]:
         "site-paper.toml": _request(load_site(EXAMPLES / "site-paper.toml").search_area_m, template),
         "site-elongated.toml": _request(load_site(EXAMPLES / "site-elongated.toml").search_area_m, template),
         "site-too-large.toml": _request(load_site(EXAMPLES / "site-too-large.toml").search_area_m, template),
+        "4 trucks, 20 m square": _request(_square_m(20.0), four_pair_template),
+        "4 trucks, 30 m square": _request(_square_m(30.0), four_pair_template),
     }
+
+
+def _linear_program_tensions_n(robot: Robot, points_m: np.ndarray, wrench: Wrench | None,
+                               bounds_n: np.ndarray) -> np.ndarray:
+    """The 4-truck baseline's tensions: statics' own, a linear program per sample the closed form cannot hold."""
+    return cable_tensions(robot, points_m, wrench, bounds_n).tension_n
+
+
+def linear_program_plan(request: DeploymentRequest) -> tuple[float, float, float]:
+    """The 4-truck baseline: (time s, perimeter m, covered fraction) of the planner on statics' tensions."""
+    with mock.patch.object(deployment, "placement_tensions_n", _linear_program_tensions_n):
+        started = time.perf_counter()
+        plan = plan_deployment(request)
+        return time.perf_counter() - started, plan.placement.perimeter_m, plan.coverage.fraction
 
 
 def global_search(request: DeploymentRequest) -> tuple[float, bool]:
@@ -85,13 +112,14 @@ def global_search(request: DeploymentRequest) -> tuple[float, bool]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--no-baseline", action="store_true", help="skip the (slow) global-search baseline")
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="skip the (slow) baselines: global search, 4-truck plan with a linear program per sample")
     args = parser.parse_args()
     template = load_robot(EXAMPLES / "paper-triangle.toml")
     rows, details = [], {}
     print(f"{'case':<22} {'time s':>7} {'evals':>6} {'perimeter m':>12} {'rule m':>8} {'covered':>8} "
           f"{'rule covers':>11} {'max length m':>12} {'max tension N':>13}")
-    for name, request in cases(template).items():
+    for name, request in cases(template, load_robot(EXAMPLES / "square-4pair.toml")).items():
         started = time.perf_counter()
         plan = plan_deployment(request)
         elapsed = time.perf_counter() - started
@@ -121,8 +149,15 @@ def main() -> None:
             details[name] |= {"baseline_s": baseline_s, "baseline_perimeter_m": perimeter, "baseline_covers": covers}
             outcome = "covers" if covers else "does not cover"
             note += f"; global search {perimeter:.1f} m ({outcome}) in {baseline_s:.1f} s"
+        baseline = "differential evolution"
+        if name in LINEAR_PROGRAM_CASES and not args.no_baseline:
+            baseline_s, perimeter, fraction = linear_program_plan(request)
+            baseline_rate, baseline = 1.0 / baseline_s, "linprog per sample"
+            details[name] |= {"baseline_s": baseline_s, "baseline_perimeter_m": perimeter,
+                              "baseline_covered_fraction": fraction}
+            note += f"; with a linear program per sample {perimeter:.1f} m, {100 * fraction:.1f}% in {baseline_s:.1f} s"
         rows.append(Row(f"plan {name}", "seeded local search", 1.0 / elapsed,
-                        baseline="differential evolution" if baseline_rate else "",
+                        baseline=baseline if baseline_rate else "",
                         baseline_rate_per_s=baseline_rate, goal_ratio=GOAL_RATIO if baseline_rate else None,
                         note=note))
     print("(* = covered with the margin)\n")
