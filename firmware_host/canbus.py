@@ -2,11 +2,53 @@
 
 from __future__ import annotations
 
+import re
 import socket
+from collections import deque
 
 import can
+import serial
+from can.exceptions import error_check
+from can.interfaces.slcan import slcanBus
 
 from firmware_host.config import BusConfig
+
+_SLCAN_LINE = re.compile(rb"[^\r\a]*[\r\a]")  # one reply or frame, with its terminator (OK \r, error \a)
+
+
+class BulkSlcanBus(slcanBus):
+    """python-can's slcan bus reading all that is waiting in one system call.
+
+    python-can 4.6 reads one byte per call: 22 calls per frame, two thirds of a truck agent's CPU at 250 Hz.
+    Lines keep their terminator, as ``slcanBus._read`` returns them.
+    """
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        self._lines: deque[str] = deque()
+        super().__init__(*args, **kwargs)
+
+    def _read(self, timeout: float | None) -> str | None:
+        if self._lines:
+            return self._lines.popleft()
+        deadline = serial.Timeout(timeout)
+        with error_check("Could not read from serial device"):
+            while True:
+                chunk = self.serialPortOrig.read(max(1, self.serialPortOrig.in_waiting))
+                if chunk:
+                    self._buffer.extend(chunk)
+                    end = 0
+                    for match in _SLCAN_LINE.finditer(self._buffer):
+                        self._lines.append(match.group().decode())
+                        end = match.end()
+                    del self._buffer[:end]
+                    if self._lines:
+                        return self._lines.popleft()
+                if deadline.expired():
+                    return None
+
+    def flush(self) -> None:
+        self._lines.clear()
+        super().flush()
 
 
 class BusUnavailable(RuntimeError):
@@ -31,8 +73,8 @@ def open_bus(config: BusConfig) -> can.BusABC:
         return can.Bus(interface="virtual", channel=config.channel, receive_own_messages=False)
     if config.interface == "slcan":
         try:
-            return can.Bus(interface="slcan", channel=config.channel, bitrate=config.bitrate,
-                           sleep_after_open=config.sleep_after_open_s)
+            return BulkSlcanBus(channel=config.channel, bitrate=config.bitrate,
+                                sleep_after_open=config.sleep_after_open_s)
         except can.CanError as error:
             raise BusUnavailable(f"cannot open slcan adapter {config.channel}: {error}") from None
     if config.interface == "socketcan":

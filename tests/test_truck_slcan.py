@@ -3,16 +3,20 @@ that the agent opens like a USB-CAN adapter; agents come and go while the drive 
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
+import can
 import pytest
 from truck_helpers import ROOT, WorldProcess, wait_for, write_truck_file
 
 from firmware_host.agent import TruckAgent
-from firmware_host.config import load_truck_config
+from firmware_host.canbus import BulkSlcanBus, open_bus
+from firmware_host.config import BusConfig, load_truck_config
+from hil.slcan_pty import SlcanPtyBus
 
 
 @pytest.fixture
@@ -83,3 +87,33 @@ def test_killed_agent_process_leaves_a_braked_drive(tmp_path: Path, world: World
         if agent.poll() is None:
             agent.kill()
             agent.wait(timeout=5)
+
+
+@pytest.mark.timeout(30)
+def test_the_agent_side_slcan_bus_reads_batched_frames_in_order() -> None:
+    """The adapter writes a SYNC's answers in one go: the agent's bus (one read per batch, not per byte)
+    hands them over whole and in order, then a frame split across two writes, and sends its own."""
+    adapter = SlcanPtyBus()
+    bus = open_bus(BusConfig("slcan", adapter.port_path, sleep_after_open_s=0.0))
+    try:
+        assert isinstance(bus, BulkSlcanBus)
+        wait_for(lambda: adapter.recv(0.05) is None and adapter.is_open, 5.0, "the adapter opened by the bus")
+        frames = [can.Message(arbitration_id=0x180 + i, is_extended_id=False, data=bytes([i, 0xA5, i]))
+                  for i in range(1, 4)]
+        with adapter.batch():
+            for frame in frames:
+                adapter.send(frame)
+        received = [bus.recv(2.0) for _ in frames]
+        assert [(m.arbitration_id, bytes(m.data)) for m in received] == [(f.arbitration_id, bytes(f.data))
+                                                                        for f in frames]
+        os.write(adapter._leader, b"t2812DE")  # the first half of a frame ...
+        assert bus.recv(0.05) is None
+        os.write(adapter._leader, b"AD\r")  # ... and the rest
+        split = bus.recv(2.0)
+        assert (split.arbitration_id, bytes(split.data)) == (0x281, b"\xde\xad")
+        bus.send(can.Message(arbitration_id=0x201, is_extended_id=False, data=b"\x01\x02"))
+        echoed = wait_for(lambda: adapter.recv(0.05), 5.0, "the agent's frame at the adapter")
+        assert (echoed.arbitration_id, bytes(echoed.data)) == (0x201, b"\x01\x02")
+    finally:
+        bus.shutdown()
+        adapter.shutdown()
