@@ -12,12 +12,13 @@ where the platform went is read from the plant's log (the physical truth), never
   each kind of stop at 1 m/s: operator stop, e-stop, drive fault, link cut, coordinator SIGKILL (from the
   move's start until the platform rests);
 - stop latency: request / injection -> every truck's winch decelerating. E-stop: each truck ramps from the
-  instant it latches the e-stop (its agent's log line, 1 ms resolution), its next control cycle samples the
-  ramp: latency = the latest truck's latch - request + one cycle. A stop the coordinator decides (operator
-  stop, fault, lost truck) pulls authority in to the same instant for every truck, ``stop_lead_s`` after it
-  acts: latency = its log line - request / injection + stop_lead_s. (The plant log, sampled asynchronously
-  to three 100-250 Hz cycles, sees each winch move in steps of a cycle: too coarse to time a smooth ramp's
-  onset to a few ms.);
+  coordinator's pull-in instant (its log line + ``quick_stop_lead_s``) or, if it hears later, from the
+  instant it latches the e-stop (its agent's log line, 1 ms resolution); its next control cycle samples the
+  ramp: latency = the latest truck's ramp start - request + one cycle. A stop the coordinator decides
+  (operator stop, fault, lost truck) pulls authority in to the same instant for every truck, ``stop_lead_s``
+  (a fault: ``quick_stop_lead_s``) after it acts: latency = its log line - request / injection + the lead.
+  (The plant log, sampled asynchronously to three 100-250 Hz cycles, sees each winch move in steps of a
+  cycle: too coarse to time a smooth ramp's onset to a few ms.);
 - clock-offset error: the coordinator's estimate against a direct exchange of the benchmark with each
   truck's clock (over loopback, lowest of 30 round trips, which brackets the truth within half its delay);
 - stalls: the worst gap between plant steps (the world process stalled), for every phase, and the p99 gap;
@@ -67,6 +68,7 @@ CLOCK_OFFSETS_S = {"t1": 0.0, "t2": 0.050, "t3": -0.050}
 CLOCK_DRIFTS_PPM = {"t1": 0.0, "t2": 80.0, "t3": -60.0}
 STOP_AT_PROGRESS = 0.5  # mid-cruise
 STOP_LEAD_S = MotionConfig().stop_lead_s  # a pulled-in authority ends this long after the coordinator acts
+QUICK_STOP_LEAD_S = MotionConfig().quick_stop_lead_s  # ... of an e-stop or a fault
 GOALS = {"deviation_rms_mm": 2.0, "deviation_p99_mm": 5.0, "clock_error_ms": 1.0, "estop_p99_ms": 20.0}
 
 
@@ -238,19 +240,26 @@ class FleetBench:
         self.fleet.proxies["t2"].cut()
 
     def latch_latency(self, event_s: float) -> tuple[float | None, list[float | None]]:
-        """Request -> every truck on its e-stop ramp: each agent's latch log line, plus one control cycle."""
+        """Request -> every truck on its e-stop ramp: each ramps from the coordinator's pull-in (its log line +
+        the quick lead) or, heard later, from its latch (its log line), plus one control cycle."""
+        pulled_s, _ = self.pull_in_latency(event_s, QUICK_STOP_LEAD_S)
         per_truck = []
         for truck in CLOCK_OFFSETS_S:
             log_path = self.fleet.processes[f"agent-{truck}"].log_path
             latched_s = first_after_s(log_times_s(log_path, "e-stop latched"), event_s)
-            per_truck.append(None if latched_s is None else latched_s - event_s + 1.0 / self.fleet.cycle_hz)
+            per_truck.append(None if latched_s is None or pulled_s is None
+                             else max(latched_s - event_s, pulled_s) + 1.0 / self.fleet.cycle_hz)
         return (None if None in per_truck else max(per_truck)), per_truck  # type: ignore[type-var]
 
-    def pull_in_latency(self, event_s: float) -> tuple[float | None, list[float | None]]:
-        """Event -> the pulled-in authority every truck ramps from: the coordinator's log line + stop lead."""
+    def pull_in_latency(self, event_s: float, lead_s: float = STOP_LEAD_S) -> tuple[float | None, list[float | None]]:
+        """Event -> the pulled-in authority every truck ramps from: the coordinator's log line + its lead."""
         log_path = self.fleet.processes["coordinator"].log_path
         pulled_s = first_after_s(log_times_s(log_path, "stopping on its path"), event_s)
-        return (None if pulled_s is None else pulled_s - event_s + STOP_LEAD_S), []
+        return (None if pulled_s is None else pulled_s - event_s + lead_s), []
+
+    def fault_latency(self, event_s: float) -> tuple[float | None, list[float | None]]:
+        """Fault injected -> the quick pull-in every other truck ramps from."""
+        return self.pull_in_latency(event_s, QUICK_STOP_LEAD_S)
 
     def restore_link(self) -> None:
         self.fleet.proxies["t2"].restore()
@@ -357,7 +366,7 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
                              "claimed_uncertainty_ms": estimates[truck][1] * 1e3}
                      for truck, (ref, half) in references.items()}
             repeated = {"e-stop": (bench.estop, bench.latch_latency),
-                        "drive fault": (bench.drive_fault, bench.pull_in_latency)}
+                        "drive fault": (bench.drive_fault, bench.fault_latency)}
             bench.trial("operator stop", 1.0, bench.operator_stop, bench.pull_in_latency)
             for kind, (event, latency) in repeated.items():
                 bench.trial(kind, 1.0, event, latency, bench.reset)

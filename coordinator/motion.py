@@ -19,8 +19,9 @@ The protocol's semantics (``firmware_host.playback`` implements the truck side):
 - A stop (operator, fault, lost truck, stale telemetry, snag) *pulls in* authority:
   ``Authority(until = min(T_a, now + stop_lead_s))`` to every reachable truck, same ramp, so all trucks
   ramp from the same instant and the end-effector stops on its path. An e-stop or a fault (a truck's, a
-  snag, a lost position estimate) pulls in with the plan's shorter ``quick_ramp_s`` instead: a faulted
-  winch stops by itself in its drive's quick-stop distance, and the sooner the others stop, the less
+  snag, a lost position estimate) pulls in with the plan's shorter ``quick_ramp_s`` and the shorter
+  ``quick_stop_lead_s`` instead: a faulted winch stops by itself in its drive's quick-stop distance,
+  and the sooner the others stop, the less
   the end-effector leaves its path. When a truck can no longer be heard
   (telemetry stale: a frozen or dropped link) it goes on to the T_a it last reported and ramps from
   there by itself: the others are pulled in to that instant instead, if it is still ahead.
@@ -44,7 +45,7 @@ import numpy as np
 from coordinator.errors import InputError, Refusal
 from coordinator.fleet import FleetLink
 from coordinator.planner import CablePlan, plan_chunks
-from firmware_host.protocol import STOP_LEAD_S, Authority, Jog, SetModel, Stop, TrajectoryChunk
+from firmware_host.protocol import QUICK_STOP_LEAD_S, STOP_LEAD_S, Authority, Jog, SetModel, Stop, TrajectoryChunk
 from firmware_host.timescale import latest_authority_s, ramp_extent_s
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,7 @@ class MotionConfig:
     authority_period_s: float = 0.1
     extend_guard_s: float = 0.03  # an authority closer than this to lapsing is not extended
     stop_lead_s: float = STOP_LEAD_S  # a pulled-in authority ends this long after now
+    quick_stop_lead_s: float = QUICK_STOP_LEAD_S  # ... that of an e-stop or a fault (quick ramp)
     stream_ahead_s: float = 1.0  # samples streamed beyond what the authority needs
     samples_per_chunk: int = 50
     arrival_tolerance_m: float = 0.02
@@ -77,8 +79,8 @@ class MotionConfig:
         if not self.authority_period_s + self.extend_guard_s < self.authority_horizon_s:
             raise InputError("motion config: authority_period_s + extend_guard_s must stay below "
                              "authority_horizon_s, or authority lapses between renewals")
-        if not 0 < self.stop_lead_s < self.authority_horizon_s:
-            raise InputError("motion config: need 0 < stop_lead_s < authority_horizon_s")
+        if not 0 < self.quick_stop_lead_s <= self.stop_lead_s < self.authority_horizon_s:
+            raise InputError("motion config: need 0 < quick_stop_lead_s <= stop_lead_s < authority_horizon_s")
 
 
 @dataclass
@@ -336,7 +338,7 @@ class MoveRunner:
             else:
                 move.quick = quick and not_before_s is None
                 text = f"move {move.move_id} stopping on its path (ramp {move.ramp_s:.2f} s): {reason}"
-                until_s = now + self.config.stop_lead_s
+                until_s = now + (self.config.quick_stop_lead_s if move.quick else self.config.stop_lead_s)
                 if not_before_s is not None and not_before_s > until_s:
                     until_s = not_before_s
                     text += f"; ramping with the unreachable truck's authority in {until_s - now:.2f} s"

@@ -234,8 +234,9 @@ class TruckFleetLink:
                     playback.stop(now_s)
             elif isinstance(body, p.EStop):
                 self.estop_latched = True
-                for playback in self.playbacks.values():
-                    playback.stop(now_s)
+                for playback in self.playbacks.values():  # the coordinator's pull-in usually came first
+                    if not playback.pull_in(now_s + p.QUICK_STOP_LEAD_S, now_s):
+                        playback.stop(now_s)  # not started yet (or already ramping): it never starts
                 for name, winch in self.agent.config.winches.items():
                     if winch.role == "tether":  # an incremental jog has no dead man: end it here
                         self.agent.executor(name).hold()

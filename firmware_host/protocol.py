@@ -49,6 +49,10 @@ DEFAULT_WINDOW_S = 2.0
 # a truck's own when its link to the coordinator closes (the coordinator pulls the others in at the same
 # moment, seeing that truck's token vanish), so both sides ramp from about the same instant.
 STOP_LEAD_S = 0.05
+# The shorter lead of an e-stop or a fault (with the quick ramp): the coordinator's pull-in and a truck's
+# own on ``EStop`` (a no-op when the pull-in came first), so every truck that hears within it ramps from
+# one instant; one that hears later ramps from when it does.
+QUICK_STOP_LEAD_S = 0.015
 DEFAULT_HEARTBEAT_PERIOD_S = 0.5
 MAX_CHUNK_SAMPLES = 10_000
 _RETIRED_EPOCHS_KEPT = 16
