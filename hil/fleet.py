@@ -6,8 +6,9 @@ one HIL truck file per truck whose homing length is the pair's length at the sta
 - the world process (``hil.site_world``: every emulated drive and the plant, one slcan pseudo-terminal
   per truck bus),
 - the coordinator (``rdcr-coordinator``) listening on a free loopback port,
-- one ``rdcr-agent`` per truck on its pseudo-terminal, joining the coordinator through its own
-  ``LinkProxy`` (so a test can cut or freeze one truck's radio link while every process stays alive),
+- the link proxies (``python -m hil.link_proxy``, a process of their own), one per truck;
+- one ``rdcr-agent`` per truck on its pseudo-terminal, joining the coordinator through its own link
+  (``proxies[truck]``: a test can cut or freeze one truck's radio link while every process stays alive),
   each with its own clock offset and drift.
 
 Everything is on 127.0.0.1 with multicast scouting off. ``stop()`` ends every process (SIGTERM, then
@@ -48,7 +49,7 @@ from coordinator.robot import Robot, load_robot
 from firmware_host import protocol as p
 from firmware_host.keys import generate_key_file
 from firmware_host.zenoh_session import free_tcp_endpoint
-from hil.link_proxy import LinkProxy
+from hil.link_proxy import RemoteLink
 from hil.orphan_guard import guarded_popen
 
 if TYPE_CHECKING:
@@ -88,13 +89,13 @@ class HilFleet:
     tether_agent: str | None = None  # the end-effector's tether agent (its truck file among truck_paths)
     max_speed_mps: float | None = None  # the coordinator's speed limit (None: its default)
     processes: dict[str, FleetProcess] = field(default_factory=dict)
-    proxies: dict[str, LinkProxy] = field(default_factory=dict)
+    proxies: dict[str, RemoteLink] = field(default_factory=dict)  # truck -> its link to the coordinator
     endpoint: str = ""
     key_path: Path = Path()
     plant_log_path: Path = Path()
     _argv: dict[str, list[str]] = field(default_factory=dict, repr=False)
     _starts: dict[str, int] = field(default_factory=dict, repr=False)
-    _world_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _request_locks: dict[str, threading.Lock] = field(default_factory=dict, repr=False)
 
     @property
     def site_name(self) -> str:
@@ -185,13 +186,17 @@ class HilFleet:
         ])
         self._wait_for_log(coordinator, "ready on", timeout_s)
         coordinator_port = int(self.endpoint.rsplit(":", 1)[1])
+        links = self._spawn("links", [sys.executable, "-m", "hil.link_proxy", "--target", str(coordinator_port),
+                                      *[arg for truck in trucks for arg in ("--link", truck)]],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        endpoints = json.loads(_read_line(links, timeout_s))["endpoints"]
         site_name = self.site_name
         for truck, path in trucks.items():
             data = tomllib.loads(path.read_text())
             data["bus"] = {"interface": buses[truck]["interface"], "channel": buses[truck]["channel"],
                            "bitrate": data["bus"].get("bitrate", 1_000_000), "sleep_after_open_s": 0.05}
             path.write_text(tomli_w.dumps(data))
-            proxy = LinkProxy(coordinator_port)
+            proxy = RemoteLink(truck, endpoints[truck], lambda request: self._request("links", request))
             self.proxies[truck] = proxy
             agent = self._spawn(f"agent-{truck}", [
                 sys.executable, "-m", "firmware_host.agent", "--config", str(path), "--connect", proxy.endpoint,
@@ -215,12 +220,16 @@ class HilFleet:
 
     def world_request(self, request: dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
         """Send one JSON request to the world process (fault injection, drive or plant query); thread-safe."""
-        world = self.processes["world"].process
-        assert world.stdin is not None
-        with self._world_lock:
-            world.stdin.write(json.dumps(request) + "\n")
-            world.stdin.flush()
-            return json.loads(_read_line(self.processes["world"], timeout_s))
+        return self._request("world", request, timeout_s)
+
+    def _request(self, name: str, request: dict[str, Any], timeout_s: float = 5.0) -> dict[str, Any]:
+        """One JSON request line to a helper process (``world``, ``links``) and its reply; thread-safe."""
+        entry = self.processes[name]
+        assert entry.process.stdin is not None
+        with self._request_locks.setdefault(name, threading.Lock()):
+            entry.process.stdin.write(json.dumps(request) + "\n")
+            entry.process.stdin.flush()
+            return json.loads(_read_line(entry, timeout_s))
 
     def plant_position_m(self) -> np.ndarray:
         """The platform's true position now (from the plant, not the coordinator's estimate)."""
@@ -242,7 +251,7 @@ class HilFleet:
     def restart(self, name: str, timeout_s: float = 30.0) -> FleetProcess:
         """Start ``agent-T`` or ``coordinator`` again with its first command line (after ``kill``), once
         the old process has exited; returns when the agent has joined / the coordinator is listening."""
-        if name not in self._argv or name == "world":
+        if name not in self._argv or name in ("world", "links"):
             raise ValueError(f"{name!r} cannot be restarted (known: agents and coordinator)")
         old = self.processes[name]
         if old.alive():
@@ -254,9 +263,9 @@ class HilFleet:
 
     def stop(self) -> None:
         """End every process, agents first (they brake and disable while their drives still run), then
-        the coordinator, then the world: SIGTERM, SIGKILL past the grace period. Close the proxies."""
+        the coordinator, then the world and the link proxies: SIGTERM, SIGKILL past the grace period."""
         agents = [name for name in self.processes if name.startswith("agent-")]
-        for stage in (agents, ["coordinator"], ["world"]):
+        for stage in (agents, ["coordinator"], ["world", "links"]):
             entries = [self.processes[name] for name in stage if name in self.processes]
             for entry in entries:
                 if entry.alive():
@@ -272,8 +281,6 @@ class HilFleet:
                     if stream is not None:
                         with contextlib.suppress(OSError):
                             stream.close()
-        for proxy in self.proxies.values():
-            proxy.close()
         self.proxies.clear()
 
     def __enter__(self) -> HilFleet:

@@ -5,16 +5,29 @@ every connection and refuses new ones (the peers see the link go away), ``freeze
 sockets open but stops forwarding bytes (the peers only notice when their lease expires), ``delay``
 holds every chunk for a fixed time before forwarding it. ``restore`` returns to normal.
 Binds 127.0.0.1 only.
+
+``python -m hil.link_proxy --target PORT --link NAME ...`` runs one proxy per link in a process of its
+own (forwarding must not wait for the GIL of a busy test process: that staggered the coordinator's
+messages to the trucks by 10-15 ms each) and takes ``{"link": NAME, "mode": "cut"}`` requests on stdin;
+``RemoteLink`` drives one of them like a ``LinkProxy``.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import enum
+import json
 import select
 import socket
+import sys
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from hil.json_lines import serve_requests
 
 _CHUNK_BYTES = 65536
 _POLL_S = 0.02
@@ -141,3 +154,66 @@ def _close(sock: socket.socket) -> None:
         sock.shutdown(socket.SHUT_RDWR)
     with contextlib.suppress(OSError):
         sock.close()
+
+
+def handle_request(proxies: dict[str, LinkProxy], request: dict[str, Any]) -> dict[str, Any]:
+    """Set one link's mode: ``{"link": NAME, "mode": "pass" | "cut" | "freeze" | "delay", "delay_s": S}``."""
+    proxy, mode = proxies[request["link"]], LinkMode(request["mode"])
+    if mode is LinkMode.CUT:
+        proxy.cut()
+    elif mode is LinkMode.FREEZE:
+        proxy.freeze()
+    elif mode is LinkMode.DELAY:
+        proxy.delay(float(request["delay_s"]))
+    else:
+        proxy.restore()
+    return {"ok": True, "mode": proxy.mode.value}
+
+
+@dataclass(frozen=True)
+class RemoteLink:
+    """One link of a ``python -m hil.link_proxy`` process, driven like a ``LinkProxy``."""
+
+    name: str
+    endpoint: str
+    request: Callable[[dict[str, Any]], dict[str, Any]]  # one JSON request to that process
+
+    def cut(self) -> None:
+        """Close every connection of the link and refuse new ones."""
+        self._set(LinkMode.CUT)
+
+    def freeze(self) -> None:
+        """Stop forwarding bytes but keep the connections open."""
+        self._set(LinkMode.FREEZE)
+
+    def delay(self, delay_s: float) -> None:
+        """Forward every chunk ``delay_s`` late."""
+        self._set(LinkMode.DELAY, delay_s=delay_s)
+
+    def restore(self) -> None:
+        """Forward normally again."""
+        self._set(LinkMode.PASS)
+
+    def _set(self, mode: LinkMode, **params: float) -> None:
+        reply = self.request({"link": self.name, "mode": mode.value, **params})
+        if not reply.get("ok"):
+            raise RuntimeError(f"link proxy {self.name}: {reply.get('error')}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m hil.link_proxy", description="HIL link proxies")
+    parser.add_argument("--target", type=int, required=True, help="the port every link forwards to (127.0.0.1)")
+    parser.add_argument("--link", action="append", required=True, help="a link's name (repeatable)")
+    args = parser.parse_args(argv)
+    sys.setswitchinterval(0.0005)  # a pump thread waiting for the GIL delays every byte it forwards
+    proxies = {name: LinkProxy(args.target) for name in args.link}
+    print(json.dumps({"endpoints": {name: proxy.endpoint for name, proxy in proxies.items()}}), flush=True)
+    try:
+        serve_requests(lambda request: handle_request(proxies, request))
+    finally:
+        for proxy in proxies.values():
+            proxy.close()
+
+
+if __name__ == "__main__":
+    main()

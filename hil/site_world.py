@@ -29,6 +29,7 @@ from coordinator.robot import Robot, load_robot
 from firmware_host.config import TruckConfig, load_truck_config
 from firmware_host.winch import CableModel
 from hil import world as single_world
+from hil.json_lines import serve_requests
 from hil.plant import CablePlant, PlantState
 from hil.tether import DEFAULT_DAUGHTER_MASS_KG, TetherLoad
 
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
     buses = {truck: {"interface": bus.interface, "channel": bus.channel} for truck, bus in site.buses.items()}
     print(json.dumps({"buses": buses}), flush=True)
     try:
-        single_world.serve_requests(lambda request: handle_request(site, request))
+        serve_requests(lambda request: handle_request(site, request))
     finally:
         site.stop()
         if log_file is not None:

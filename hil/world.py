@@ -17,7 +17,6 @@ import argparse
 import dataclasses
 import json
 import sys
-from collections.abc import Callable
 from typing import Any
 
 from firmware_host import cia402 as od
@@ -26,6 +25,7 @@ from firmware_host.control_loop import enter_realtime
 from firmware_host.winch import CableModel
 from hil import faults
 from hil.drive import DriveHost, EmulatedDrive, MotorParams
+from hil.json_lines import serve_requests
 from hil.transport import make_link
 
 DEFAULT_LOAD_TENSION_N = 400.0
@@ -126,18 +126,6 @@ def add_realtime_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--realtime-priority", type=int, default=DEFAULT_REALTIME_PRIORITY, choices=range(100),
                         metavar="0-99", help="SCHED_FIFO priority of the emulated drives and the plant, 0 for "
                         "best effort (default %(default)s)")
-
-
-def serve_requests(handle: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
-    """Answer JSON requests on stdin, one reply line each on stdout, until stdin closes."""
-    for line in sys.stdin:
-        if not line.strip():
-            continue
-        try:
-            reply = handle(json.loads(line))
-        except (KeyError, ValueError, TypeError) as error:
-            reply = {"ok": False, "error": str(error)}
-        print(json.dumps(reply), flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:

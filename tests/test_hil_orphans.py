@@ -119,7 +119,7 @@ def test_every_fleet_process_ends_when_its_parent_is_sigkilled(tmp_path: Path):
         line = _read_line(parent, START_TIMEOUT_S)
         assert line, f"the parent exited {parent.wait()}: {(tmp_path / 'parent.log').read_text()[-3000:]}"
         pids = json.loads(line)
-        assert set(pids) == {"world", "coordinator", "agent-t1", "agent-t2", "agent-t3"}
+        assert set(pids) == {"world", "links", "coordinator", "agent-t1", "agent-t2", "agent-t3"}
         members = _sessions_members(set(pids.values()))
         assert {pid for pid, _ in members} >= set(pids.values()), "a fleet process ended before the kill"
         assert all(_stat(pid)[1] == parent.pid for pid in pids.values())  # the launcher exec'd: same PID
