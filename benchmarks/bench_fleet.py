@@ -1,6 +1,6 @@
 """Benchmark of the whole fleet on the multi-process HIL: tracking, stops, latencies, clocks and stalls.
 
-    python -m benchmarks.bench_fleet [--seconds 180] [--cycle-hz 100] [--plant-hz 100] [--clock-bound-ms 1]
+    python -m benchmarks.bench_fleet [--seconds 180] [--cycle-hz 250] [--plant-hz 250] [--clock-bound-ms 1]
 
 Three truck agents, the coordinator and the world (drives + plant) run as their own processes on real
 Zenoh over loopback, the trucks' clocks skewed (t2 +50 ms/+80 ppm, t3 -50 ms/-60 ppm). Everything about
@@ -418,10 +418,11 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_fleet", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=180.0, help="run time budget (default %(default)s s)")
-    # 250 Hz is the field's rate; on this shared 2-core machine under other test runs the world process
-    # then stalls past the heartbeat guards, so the default is the HIL's 100 Hz.
-    parser.add_argument("--cycle-hz", type=float, default=100.0, help="agents' control cycle (default %(default)s)")
-    parser.add_argument("--plant-hz", type=float, default=100.0, help="plant step rate (default %(default)s)")
+    # 250 Hz is the field's rate and the HIL's default.
+    parser.add_argument("--cycle-hz", type=float, default=HilFleet.cycle_hz,
+                        help="agents' control cycle (default %(default)s)")
+    parser.add_argument("--plant-hz", type=float, default=HilFleet.plant_hz,
+                        help="plant step rate (default %(default)s)")
     parser.add_argument("--min-trials", type=int, default=3, help="e-stop and fault trials at least (default 3)")
     parser.add_argument("--clock-bound-ms", type=float, default=1.0,
                         help="the coordinator's clock bound to start a move (default the field's %(default)s ms)")

@@ -56,6 +56,7 @@ if TYPE_CHECKING:
     from coordinator.cli.fleet import CoordinatorClient
 
 _GRACE_S = 5.0
+HIL_AGENT_PRIORITY = 20  # SCHED_FIFO of the agents' control cycles (the world runs at 30), best effort
 TPDO_SILENCE_S = 0.5
 
 
@@ -83,8 +84,8 @@ class HilFleet:
     start_position_m: tuple[float, float, float] = (0.0, 0.0, 1.0)
     clock_offsets_s: dict[str, float] = field(default_factory=dict)
     clock_drifts_ppm: dict[str, float] = field(default_factory=dict)
-    cycle_hz: float = 100.0
-    plant_hz: float = 100.0
+    cycle_hz: float = 250.0  # the agents' control cycle, as on the trucks
+    plant_hz: float = 250.0
     max_clock_uncertainty_ms: float = 1.0  # the coordinator's bound to start a move (the field's 1 ms)
     tether_agent: str | None = None  # the end-effector's tether agent (its truck file among truck_paths)
     max_speed_mps: float | None = None  # the coordinator's speed limit (None: its default)
@@ -114,6 +115,9 @@ class HilFleet:
             truck = data["truck_id"]
             data["state_dir"] = str(self.workdir / f"state-{truck}")
             data.pop("blackbox_dir", None)
+            # The agents' control cycles at real-time priority (below the world's, which stands for the
+            # hardware), as on a truck computer: a late SYNC costs a millimetre per millisecond at 1 m/s.
+            data.setdefault("realtime_priority", HIL_AGENT_PRIORITY)
             # Heartbeats both ways get the same TPDO_SILENCE_S allowance for a stalled world or agent.
             data["drive_heartbeat_consumer_s"] = max(data.get("drive_heartbeat_consumer_s", 0.0), TPDO_SILENCE_S)
             for name, winch in data["winches"].items():

@@ -10,6 +10,7 @@ it lowers), then raising it off the ground again (payload back).
 from __future__ import annotations
 
 import json
+import math
 import time
 import tomllib
 from collections.abc import Callable
@@ -57,7 +58,7 @@ def _tolerant_copies(folder: Path) -> list[Path]:
         for winch in data["winches"].values():
             winch["eds"] = str((path.parent / winch["eds"]).resolve())
             winch["heartbeat_timeout_s"] = HEARTBEAT_ALLOWANCE_S
-            winch["missing_tpdo_cycles"] = 150  # 1.5 s at the fleet's 100 Hz
+            winch["missing_tpdo_cycles"] = math.ceil(HEARTBEAT_ALLOWANCE_S * HilFleet.cycle_hz)  # 1.5 s too
             winch["following_error"] = {"base_m": 0.1, "per_speed_s": 0.5,  # a stalled world at 0.3 m/s
                                         "drive_window_m": 0.3, "drive_timeout_s": 0.5}
         paths.append(folder / path.name)
