@@ -25,11 +25,11 @@ where the platform went is read from the plant's log (the physical truth), never
 - cost: the CPU time of the world process per plant step (its drive hosts included) and of each agent
   per control cycle, over the trials, with each process's share of one core.
 
-Goals: path deviation < 2 mm RMS and < 5 mm p99 at 1 m/s including stops; clock-offset error < 1 ms;
-e-stop to every winch decelerating p99 < 20 ms. The trials of e-stop and fault repeat while ``--seconds``
-lasts (at least ``--min-trials`` each; the fixed phases come first whatever the budget, 2-8 minutes
-depending on how long a loaded machine keeps the clocks above the start bound); p99 of fewer than 100
-trials is their maximum.
+Goals: path deviation < 2 mm RMS and < 5 mm p99 at 1 m/s including the fleet's stops (operator stop,
+e-stop, coordinator loss, link cut; a drive fault, whose winch stops alone, is reported apart); clock-offset
+error < 1 ms; e-stop to every winch decelerating p99 < 20 ms. The trials of e-stop and fault repeat while
+``--seconds`` lasts (at least ``--min-trials`` each; the fixed phases come first whatever the budget,
+2-4 minutes); p99 of fewer than 100 trials is their maximum.
 """
 
 from __future__ import annotations
@@ -385,13 +385,16 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
     estops = [t.latency_s for t in trials if t.kind == "e-stop" and t.latency_s is not None]
     faults = [t.latency_s for t in trials if t.kind == "drive fault" and t.latency_s is not None]
     plan_trips = [t.plan_round_trip_s for t in trials]
-    deviation_1 = _pooled_deviation(at_1)
+    # The issue's goal: moves and the stops the fleet makes together (operator stop, e-stop, coordinator
+    # loss, link cut). A drive fault stops its own winch alone (its drive cannot follow): reported apart.
+    deviation_1 = _pooled_deviation([t for t in at_1 if t.kind != "drive fault"])
     summary = {
         "plan latency (client round trip)": _stats_ms(plan_trips),
         "plan latency (service planning)": _stats_ms([t.plan_s for t in trials]),
         "deviation moves @0.5 m/s": _pooled_deviation([t for t in trials if t.kind == "move" and t.speed_mps == 0.5]),
         "deviation moves @1 m/s": _pooled_deviation([t for t in at_1 if t.kind == "move"]),
         "deviation @1 m/s incl. stops": deviation_1,
+        "deviation @1 m/s drive faults": _pooled_deviation([t for t in at_1 if t.kind == "drive fault"]),
         "e-stop -> every winch decelerating": _stats_ms(estops),
         "drive fault -> every winch on the pulled-in ramp": _stats_ms(faults),
         "operator stop -> every winch on the pulled-in ramp": _stats_ms(
