@@ -1,6 +1,7 @@
 """Benchmark of the whole fleet on the multi-process HIL: tracking, stops, latencies, clocks and stalls.
 
-    python -m benchmarks.bench_fleet [--seconds 180] [--cycle-hz 250] [--plant-hz 250] [--clock-bound-ms 1]
+    python -m benchmarks.bench_fleet [--seconds 180] [--cycle-hz 250] [--plant-hz 250] [--agent-priority 20]
+                                     [--clock-bound-ms 1]
 
 Three truck agents, the coordinator and the world (drives + plant) run as their own processes on real
 Zenoh over loopback, the trucks' clocks skewed (t2 +50 ms/+80 ppm, t3 -50 ms/-60 ppm). Everything about
@@ -343,12 +344,13 @@ def format_report(report: dict[str, Any]) -> str:
 
 
 def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock_bound_ms: float,
-        workdir: Path) -> dict[str, Any]:
+        workdir: Path, agent_priority: int | None = None) -> dict[str, Any]:
     """Run the benchmark on a new fleet; every process ends before it returns."""
     began = time.monotonic()
     fleet = HilFleet(EXAMPLES / "paper-triangle.toml", [EXAMPLES / f"truck-t{i}.toml" for i in (1, 2, 3)],
                      EXAMPLES / "site-paper.toml", workdir, START_M, CLOCK_OFFSETS_S, CLOCK_DRIFTS_PPM,
-                     cycle_hz=cycle_hz, plant_hz=plant_hz, max_clock_uncertainty_ms=clock_bound_ms, max_speed_mps=1.0)
+                     cycle_hz=cycle_hz, plant_hz=plant_hz, max_clock_uncertainty_ms=clock_bound_ms, max_speed_mps=1.0,
+                     agent_realtime_priority=agent_priority)
     with fleet:
         client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="bench",
                                       keyring=load_keyring(fleet.key_path))
@@ -421,18 +423,19 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_fleet", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=180.0, help="run time budget (default %(default)s s)")
-    # 250 Hz is the field's rate and the HIL's default.
-    parser.add_argument("--cycle-hz", type=float, default=HilFleet.cycle_hz,
-                        help="agents' control cycle (default %(default)s)")
-    parser.add_argument("--plant-hz", type=float, default=HilFleet.plant_hz,
-                        help="plant step rate (default %(default)s)")
+    # The field's 250 Hz, the agents' cycles at real-time priority below the world's (as on a truck).
+    parser.add_argument("--cycle-hz", type=float, default=250.0, help="agents' control cycle (default %(default)s)")
+    parser.add_argument("--plant-hz", type=float, default=250.0, help="plant step rate (default %(default)s)")
+    parser.add_argument("--agent-priority", type=int, default=20,
+                        help="SCHED_FIFO priority of the agents' control cycles, 0 for none (default %(default)s)")
     parser.add_argument("--min-trials", type=int, default=3, help="e-stop and fault trials at least (default 3)")
     parser.add_argument("--clock-bound-ms", type=float, default=1.0,
                         help="the coordinator's clock bound to start a move (default the field's %(default)s ms)")
     parser.add_argument("--workdir", type=Path, default=None, help="logs (default: a new temp folder)")
     args = parser.parse_args(argv)
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="rdcr-bench-fleet-"))
-    report = run(args.seconds, args.cycle_hz, args.plant_hz, args.min_trials, args.clock_bound_ms, workdir)
+    report = run(args.seconds, args.cycle_hz, args.plant_hz, args.min_trials, args.clock_bound_ms, workdir,
+                 args.agent_priority or None)
     print(format_report(report))
     print(f"results: {write_results('fleet', [], extra=report)}")
 

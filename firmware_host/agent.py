@@ -287,7 +287,7 @@ def main(argv: list[str] | None = None) -> None:
     finally:
         # A shutdown that hangs (a dead bus or peer in the middle of a call) must not keep the service up:
         # past SHUTDOWN_LIMIT_S every thread's stack goes to the log and the process exits 1.
-        faulthandler.dump_traceback_later(SHUTDOWN_LIMIT_S, exit=True)
+        faulthandler.dump_traceback_later(SHUTDOWN_LIMIT_S, exit=True, file=sys.__stderr__)
         notifier.stopping("stopping: motion to rest on the path, brakes on, drives off")
         if link is not None:
             link.stop_motion()
@@ -300,6 +300,7 @@ def main(argv: list[str] | None = None) -> None:
         notifier.close()
         if world is not None:
             world.stop()
+        faulthandler.cancel_dump_traceback_later()
     sys.exit(code)
 
 

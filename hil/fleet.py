@@ -56,7 +56,6 @@ if TYPE_CHECKING:
     from coordinator.cli.fleet import CoordinatorClient
 
 _GRACE_S = 5.0
-HIL_AGENT_PRIORITY = 20  # SCHED_FIFO of the agents' control cycles (the world runs at 30), best effort
 TPDO_SILENCE_S = 0.5
 
 
@@ -84,8 +83,12 @@ class HilFleet:
     start_position_m: tuple[float, float, float] = (0.0, 0.0, 1.0)
     clock_offsets_s: dict[str, float] = field(default_factory=dict)
     clock_drifts_ppm: dict[str, float] = field(default_factory=dict)
-    cycle_hz: float = 250.0  # the agents' control cycle, as on the trucks
-    plant_hz: float = 250.0
+    # The agents' control cycle and the plant's step: the field's 250 Hz and real-time agents make the HIL
+    # track best (benchmarks/bench_fleet.py runs so), but a shared 2-core machine running other suites
+    # starves the normal-priority processes (coordinator, Zenoh, tests) then: tests and the demo run 100 Hz.
+    cycle_hz: float = 100.0
+    plant_hz: float = 100.0
+    agent_realtime_priority: int | None = None  # SCHED_FIFO of the agents' control cycles (the world's is 30)
     max_clock_uncertainty_ms: float = 1.0  # the coordinator's bound to start a move (the field's 1 ms)
     tether_agent: str | None = None  # the end-effector's tether agent (its truck file among truck_paths)
     max_speed_mps: float | None = None  # the coordinator's speed limit (None: its default)
@@ -115,9 +118,8 @@ class HilFleet:
             truck = data["truck_id"]
             data["state_dir"] = str(self.workdir / f"state-{truck}")
             data.pop("blackbox_dir", None)
-            # The agents' control cycles at real-time priority (below the world's, which stands for the
-            # hardware), as on a truck computer: a late SYNC costs a millimetre per millisecond at 1 m/s.
-            data.setdefault("realtime_priority", HIL_AGENT_PRIORITY)
+            if self.agent_realtime_priority is not None:  # below the world's, which stands for the hardware
+                data["realtime_priority"] = self.agent_realtime_priority
             # Heartbeats both ways get the same TPDO_SILENCE_S allowance for a stalled world or agent.
             data["drive_heartbeat_consumer_s"] = max(data.get("drive_heartbeat_consumer_s", 0.0), TPDO_SILENCE_S)
             for name, winch in data["winches"].items():

@@ -46,7 +46,7 @@ SPEED_MPS = 0.5
 FOLLOWING_ERROR = {"base_m": 0.05, "per_speed_s": 0.6, "drive_window_m": 0.5}
 # Pole-top errors of the crew's robot file (per pair, metres).
 POLE_ERRORS_M = np.array([[0.06, -0.04, 0.05], [-0.05, 0.03, -0.06], [0.04, 0.06, 0.05]])
-TIMING = ("clock", "telemetry", "moving at", "jog of", "first chunks took")
+TIMING = ("clock", "telemetry", "moving at", "jog of", "first chunks took", "authority lapsed")
 RDCR = [sys.executable, "-c", "from coordinator.cli.main import main; main()"]
 
 

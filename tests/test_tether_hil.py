@@ -58,7 +58,7 @@ def _tolerant_copies(folder: Path) -> list[Path]:
         for winch in data["winches"].values():
             winch["eds"] = str((path.parent / winch["eds"]).resolve())
             winch["heartbeat_timeout_s"] = HEARTBEAT_ALLOWANCE_S
-            winch["missing_tpdo_cycles"] = math.ceil(HEARTBEAT_ALLOWANCE_S * HilFleet.cycle_hz)  # 1.5 s too
+            winch["missing_tpdo_cycles"] = math.ceil(HEARTBEAT_ALLOWANCE_S * HilFleet.cycle_hz)  # 1.5 s as well
             winch["following_error"] = {"base_m": 0.1, "per_speed_s": 0.5,  # a stalled world at 0.3 m/s
                                         "drive_window_m": 0.3, "drive_timeout_s": 0.5}
         paths.append(folder / path.name)
