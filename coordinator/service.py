@@ -61,6 +61,10 @@ from firmware_host.zenoh_session import undeclare_all
 
 log = logging.getLogger(__name__)
 
+# Python hands the GIL over every 5 ms by default: an e-stop (answered on a Zenoh callback thread) would
+# wait that long per hand-off behind the supervisor, the estimator and the telemetry callbacks.
+GIL_SWITCH_S = 0.0005
+
 REPLY_SENDER = "coordinator"
 # A Cartesian jog must stay inside the workspace this long past its lease (the winches' stopping time).
 CARTESIAN_JOG_LOOKAHEAD_S = 0.5
@@ -758,6 +762,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     """Run the service until SIGTERM/SIGINT; exit 0 after stopping motion, 2 on bad input."""
     args = build_parser().parse_args(argv)
+    sys.setswitchinterval(GIL_SWITCH_S)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         site, robot = load_site(args.site), load_robot(args.robot)
