@@ -28,7 +28,6 @@ import json
 import logging
 import os
 import queue
-import signal
 import sys
 import threading
 import time
@@ -57,6 +56,7 @@ from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
 from firmware_host.keys import KeyFileError, Keyring, load_keyring
 from firmware_host.sdnotify import ServiceNotifier
+from firmware_host.stop_signals import StopSignals
 from firmware_host.zenoh_session import undeclare_all
 
 log = logging.getLogger(__name__)
@@ -764,6 +764,7 @@ def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     sys.setswitchinterval(GIL_SWITCH_S)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    stop = StopSignals()
     try:
         site, robot = load_site(args.site), load_robot(args.robot)
         installed = InstalledModelStore(Path(args.state_dir) if args.state_dir else _default_state_dir(),
@@ -775,6 +776,7 @@ def main(argv: list[str] | None = None) -> None:
         session = open_session(listen=args.listen, connect=args.connect)
     except (RdcrError, KeyFileError) as error:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
+        stop.close()
         sys.exit(2)
     try:
         config = ServiceConfig(max_clock_uncertainty_s=args.max_clock_uncertainty_ms * 1e-3,
@@ -786,10 +788,8 @@ def main(argv: list[str] | None = None) -> None:
     except RdcrError as error:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
         session.close()
+        stop.close()
         sys.exit(2)
-    stop = threading.Event()  # before this, a signal ends the process at once: nothing moves yet
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
     where = f"{', '.join(args.listen + args.connect)} (site {site.name})"
     notifier = ServiceNotifier()  # systemd Type=notify: READY, watchdog pings while healthy, STOPPING
     notifier.ready(f"serving {where}")
@@ -802,6 +802,7 @@ def main(argv: list[str] | None = None) -> None:
     coordinator.close("coordinator shutting down (signal)")
     notifier.close()
     session.close()
+    stop.close()
     sys.exit(0)
 
 

@@ -17,7 +17,6 @@ import faulthandler
 import json
 import logging
 import os
-import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -34,6 +33,7 @@ from firmware_host.executor import Mode, MotionRefused, WinchExecutor, WinchStat
 from firmware_host.keys import KeyFileError
 from firmware_host.sdnotify import ServiceNotifier
 from firmware_host.state import HomingStore
+from firmware_host.stop_signals import StopSignals
 from firmware_host.zenoh_session import ZenohConfigError
 
 log = logging.getLogger(__name__)
@@ -239,6 +239,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.connect and not (args.site and args.keys):
         parser.error("--connect needs --site and --keys")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s")
+    stop = StopSignals()
     world = None
     try:
         config = load_truck_config(args.config)
@@ -249,9 +250,8 @@ def main(argv: list[str] | None = None) -> None:
         agent = TruckAgent(config, clock=Clock(args.clock_offset, args.clock_drift_ppm))
     except (TruckConfigError, BusUnavailable) as error:
         print(f"rdcr-agent: error: {error}", file=sys.stderr)
+        stop.close()
         sys.exit(2)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     notifier = ServiceNotifier()
     code = 0
     link = None
@@ -282,8 +282,6 @@ def main(argv: list[str] | None = None) -> None:
     except (KeyFileError, ZenohConfigError) as error:
         print(f"rdcr-agent: error: {error}", file=sys.stderr)
         code = 2
-    except KeyboardInterrupt:
-        pass
     finally:
         # A shutdown that hangs (a dead bus or peer in the middle of a call) must not keep the service up:
         # past SHUTDOWN_LIMIT_S every thread's stack goes to the log and the process exits 1.
@@ -301,6 +299,7 @@ def main(argv: list[str] | None = None) -> None:
         if world is not None:
             world.stop()
         faulthandler.cancel_dump_traceback_later()
+        stop.close()
     sys.exit(code)
 
 
