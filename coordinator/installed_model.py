@@ -13,13 +13,13 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
-import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator.errors import RdcrError
 from coordinator.robot import Robot, parse_robot
+from firmware_host.state import write_text_atomically
 
 MODEL_FILE = "installed-robot.toml"
 RECORD_FILE = "installed-robot.json"
@@ -27,21 +27,6 @@ RECORD_FILE = "installed-robot.json"
 
 def _file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file, fsynced, then renamed over it."""
-    temporary = path.with_name(path.name + ".tmp")
-    with temporary.open("w") as file:
-        file.write(text)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(temporary, path)
-    directory = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(directory)
-    finally:
-        os.close(directory)
 
 
 @dataclass(frozen=True)
@@ -57,8 +42,8 @@ class InstalledModelStore:
                   "model_hash": robot.model_hash(), "robot": robot.name,
                   "installed_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        _write_atomically(self.state_dir / MODEL_FILE, robot_toml)
-        _write_atomically(self.state_dir / RECORD_FILE, json.dumps(record, indent=1) + "\n")
+        write_text_atomically(self.state_dir / MODEL_FILE, robot_toml)
+        write_text_atomically(self.state_dir / RECORD_FILE, json.dumps(record, indent=1) + "\n")
 
     def resolve(self, from_file: Robot) -> tuple[Robot, str]:
         """The model to run, given the robot file's ``from_file``, and a line for the log ("" if none kept)."""

@@ -14,6 +14,22 @@ import os
 from pathlib import Path
 
 
+def write_text_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file, fsynced and renamed over it, the directory
+    fsynced too: a reader sees the old file or the new one, never a mix, and a crash loses neither."""
+    temporary = path.with_name(path.name + ".tmp")
+    with temporary.open("w", encoding="utf-8") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temporary, path)
+    directory = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(directory)
+    finally:
+        os.close(directory)
+
+
 @dataclasses.dataclass(frozen=True)
 class HomingRecord:
     """What homing established: the drive's identity, its token, where and when."""
@@ -41,18 +57,7 @@ class HomingStore:
     def save(self, record: HomingRecord) -> None:
         """Write the record atomically: readers see the old file or the new one, never a mix."""
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        path = self.path(record.winch)
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "w", encoding="utf-8") as handle:
-            json.dump(dataclasses.asdict(record), handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-        directory = os.open(self.state_dir, os.O_RDONLY)
-        try:
-            os.fsync(directory)
-        finally:
-            os.close(directory)
+        write_text_atomically(self.path(record.winch), json.dumps(dataclasses.asdict(record)))
 
     def load(self, winch: str) -> HomingRecord | None:
         """The stored record, or None when there is none or it is unreadable."""
