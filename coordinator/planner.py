@@ -29,7 +29,15 @@ from coordinator.errors import InputError, Refusal
 from coordinator.kinematics import cable_rates, inverse_kinematics
 from coordinator.robot import Robot
 from coordinator.statics import cable_tensions
-from firmware_host.protocol import RAMP_PEAK_SLOWDOWN, TrajectoryChunk, WinchLimits, ramp_duration_s, ramp_extent_s
+from firmware_host.protocol import (
+    MAX_CATCH_UP_S,
+    RAMP_PEAK_SLOWDOWN,
+    TrajectoryChunk,
+    WinchLimits,
+    ramp_duration_s,
+    ramp_extent_s,
+    shortest_ramp_s,
+)
 
 _COLLINEAR_TOLERANCE = 1e-9  # |cross| of unit directions below which two segments are one line
 _MIN_SEGMENT_M = 1e-6
@@ -74,6 +82,8 @@ class PlannerConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"planner {name} must be a finite number >= 0, got {value!r}")
+        if self.min_ramp_s <= 2.0 * MAX_CATCH_UP_S:  # a truck may shorten a ramp by that much to catch up
+            raise InputError(f"planner min_ramp_s must be > {2.0 * MAX_CATCH_UP_S} s, got {self.min_ramp_s!r}")
 
 
 @dataclass(frozen=True)
@@ -317,12 +327,13 @@ def _stop_decel(config: PlannerConfig, limits: list[CableLimits]) -> float:
 def _quick_ramp_s(config: PlannerConfig, peak_speed_mps: float, rates_mps: np.ndarray, cable_accel_mps2: np.ndarray,
                   max_accel_mps2: np.ndarray, ramp_s: float) -> float:
     """The shortest ramp that keeps the end-effector within ``quick_stop_decel_mps2`` and, begun at any sample,
-    every cable within its winch's acceleration: |L''| + |L'| 1.5 / R <= max (firmware_host.timescale)."""
-    headroom = max_accel_mps2 - np.abs(cable_accel_mps2)  # >= |L'| 1.5 / ramp_s > 0 after the limit fit
+    every cable within its winch's acceleration: |L''| + |L'| 1.5 / R' <= max (firmware_host.timescale) even
+    for R' the shortest ramp a truck catching up a late pull-in runs (``shortest_ramp_s``)."""
+    headroom = max_accel_mps2 - np.abs(cable_accel_mps2)  # >= |L'| 1.5 / R' > 0 after the limit fit
     needed = np.divide(RAMP_PEAK_SLOWDOWN * np.abs(rates_mps), headroom, out=np.zeros_like(headroom),
                        where=headroom > 0)
     decel_s = ramp_duration_s(peak_speed_mps, config.quick_stop_decel_mps2, config.min_ramp_s)
-    quick_s = max(decel_s, float(np.max(needed)))
+    quick_s = max(decel_s, float(np.max(needed)) + 2.0 * MAX_CATCH_UP_S)
     return min(ramp_s, quick_s)
 
 
@@ -390,8 +401,10 @@ def _fit_to_winches(robot: Robot, waypoints: np.ndarray, start_speed: float, con
         rates = cable_rates(robot, positions, velocities)
         cable_accel = _cable_accelerations(robot, positions, velocities, accelerations, lengths, rates)
         peak_rate = np.max(np.abs(rates), axis=0)
-        # The ramp adds up to |rate| * 1.5 / R to a cable's acceleration (firmware_host.timescale).
-        peak_accel = np.max(np.abs(cable_accel) + np.abs(rates) * RAMP_PEAK_SLOWDOWN / ramp_s, axis=0)
+        # The ramp adds up to |rate| * 1.5 / R' to a cable's acceleration (firmware_host.timescale), R' the
+        # shortest a truck runs for R (one catching up a late pull-in).
+        peak_accel = np.max(np.abs(cable_accel) + np.abs(rates) * RAMP_PEAK_SLOWDOWN / shortest_ramp_s(ramp_s),
+                            axis=0)
         speed_ratio = float(np.min(max_rate / np.maximum(peak_rate, 1e-12)))
         accel_ratio = float(np.min(max_accel / np.maximum(peak_accel, 1e-12)))
         if speed_ratio >= 1.0 and accel_ratio >= 1.0:

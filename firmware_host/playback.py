@@ -9,8 +9,9 @@ movement authority (``Authority``: until T_a, ramp R, in this truck's clock). Th
   ramp of ``timescale.path_time``: every truck applies the same T_a and R to its own part of one path,
   so the end-effector decelerates on that path with no message exchanged;
 - authority is extended only while T_a has not passed (once a ramp starts it is irrevocable, so every
-  truck finishes the same ramp), and may be pulled in (a stop) to any time not in the past, with the
-  same ramp or a shorter one (the quick ramp of an e-stop or a fault), never a longer one;
+  truck finishes the same ramp), and may be pulled in (a stop), with the same ramp or a shorter one (the
+  quick ramp of an e-stop or a fault), never a longer one; a pull-in heard after its instant is caught
+  up: the ramp starts now, shortened to end where it would have (``timescale.catch_up_ramp_s``);
 - after the final sample the winch holds the final length; outside the streamed samples ``None`` is
   returned and the executor holds the winch by itself (a local stop: the fault is reported).
 """
@@ -20,7 +21,7 @@ from __future__ import annotations
 import threading
 
 from firmware_host.setpoints import Setpoint
-from firmware_host.timescale import path_time
+from firmware_host.timescale import catch_up_ramp_s, path_time
 from firmware_host.trajectory import HermiteTrajectory
 
 # How late (truck clock) the first authority may arrive after the trajectory's start and still begin.
@@ -72,16 +73,18 @@ class TrajectoryPlayback:
                     )
                 self._authority_s, self._ramp_s = until_s, ramp_s
                 return
+            if now_s >= self._authority_s:
+                return  # the ramp has begun: irrevocable, every truck finishes the same one
             quicker_pull_in = ramp_s < self._ramp_s and until_s <= self._authority_s
             if ramp_s != self._ramp_s and not quicker_pull_in:
                 raise PlaybackError(f"move {self.move_id}: ramp changed from {self._ramp_s} s to {ramp_s} s "
                                     "(only a pull-in may shorten it)")
-            if now_s >= self._authority_s:
-                return  # the ramp has begun: irrevocable, every truck finishes the same one
             if until_s > self._authority_s:
                 self._authority_s = until_s  # an extension (same ramp)
-            else:
-                self._authority_s, self._ramp_s = max(until_s, now_s), ramp_s
+            elif until_s >= now_s:
+                self._authority_s, self._ramp_s = until_s, ramp_s
+            else:  # heard after its instant: catch up, to rest where every other truck comes to rest
+                self._authority_s, self._ramp_s = now_s, catch_up_ramp_s(ramp_s, now_s - until_s)
 
     def pull_in(self, until_s: float, now_s: float) -> bool:
         """End authority at ``until_s`` if that is sooner (never before now; nothing once the ramp began).

@@ -36,11 +36,13 @@ from typing import Annotated, Any, ClassVar, Literal
 import msgspec
 
 from firmware_host.keys import Keyring
+from firmware_host.timescale import MAX_CATCH_UP_S as MAX_CATCH_UP_S
 from firmware_host.timescale import RAMP_PEAK_SLOWDOWN as RAMP_PEAK_SLOWDOWN
 from firmware_host.timescale import latest_authority_s as latest_authority_s
 from firmware_host.timescale import path_time as path_time
 from firmware_host.timescale import ramp_duration_s as ramp_duration_s
 from firmware_host.timescale import ramp_extent_s as ramp_extent_s
+from firmware_host.timescale import shortest_ramp_s as shortest_ramp_s
 
 PROTOCOL_VERSION = 1
 MAC_DOMAIN = b"RDCR-MAC-1\x00"
@@ -50,9 +52,9 @@ DEFAULT_WINDOW_S = 2.0
 # moment, seeing that truck's token vanish), so both sides ramp from about the same instant.
 STOP_LEAD_S = 0.05
 # The shorter lead of an e-stop or a fault (with the quick ramp): the coordinator's pull-in and a truck's
-# own on ``EStop`` (a no-op when the pull-in came first), so every truck that hears within it ramps from
-# one instant; one that hears later ramps from when it does.
-QUICK_STOP_LEAD_S = 0.015
+# own on ``EStop`` (a no-op when the pull-in came first). Every truck that hears within it ramps from one
+# instant; one that hears later catches up (``timescale.catch_up_ramp_s``: it stops where the others do).
+QUICK_STOP_LEAD_S = 0.005
 DEFAULT_HEARTBEAT_PERIOD_S = 0.5
 MAX_CHUNK_SAMPLES = 10_000
 _RETIRED_EPOCHS_KEPT = 16

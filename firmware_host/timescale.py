@@ -16,7 +16,14 @@ end-effector's added deceleration is at most v 1.5 / R for path speed v, hence t
 
     R = max(min_ramp_s, 1.5 v_peak / a_stop)
 
-keeps that added deceleration within a_stop (``ramp_duration_s``). Pure functions, no I/O.
+keeps that added deceleration within a_stop (``ramp_duration_s``).
+
+A truck that hears a pull-in only after its instant T_a has passed, by d, cannot ramp from T_a; ramped
+from its own "now" with R it would come to rest d (path time) further along than the others, off the
+path. It *catches up* instead: it ramps from now with R - 2d (``catch_up_ramp_s``), which ends at the
+same path time T_a + R/2 as every other truck, and its path time departs from theirs by at most 3d/16
+on the way. d counts up to ``MAX_CATCH_UP_S``; the planner keeps every winch within its limits with the
+shortest such ramp (``shortest_ramp_s``). Pure functions, no I/O.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ import numpy as np
 
 RAMP_PEAK_SLOWDOWN = 1.5  # max |tau''| * R
 RAMP_PATH_FRACTION = 0.5  # (tau at the end of the ramp - T_a) / R
+MAX_CATCH_UP_S = 0.025  # how late a pull-in may be heard and still be caught up in full
 
 
 def ramp_duration_s(peak_speed_mps: float, stop_decel_mps2: float, min_ramp_s: float = 0.1) -> float:
@@ -36,6 +44,17 @@ def ramp_duration_s(peak_speed_mps: float, stop_decel_mps2: float, min_ramp_s: f
     if not (math.isfinite(stop_decel_mps2) and stop_decel_mps2 > 0):
         raise ValueError(f"stop deceleration must be finite and > 0, got {stop_decel_mps2}")
     return max(min_ramp_s, RAMP_PEAK_SLOWDOWN * peak_speed_mps / stop_decel_mps2)
+
+
+def shortest_ramp_s(ramp_s: float) -> float:
+    """The shortest ramp a truck may run for a granted ramp ``ramp_s`` (one caught up ``MAX_CATCH_UP_S`` late)."""
+    return ramp_s - 2.0 * MAX_CATCH_UP_S
+
+
+def catch_up_ramp_s(ramp_s: float, late_s: float) -> float:
+    """The ramp that, begun ``late_s`` after the authority time, ends where ``ramp_s`` begun on time does
+    (``late_s`` counted up to ``MAX_CATCH_UP_S``)."""
+    return ramp_s - 2.0 * min(max(late_s, 0.0), MAX_CATCH_UP_S)
 
 
 def ramp_extent_s(ramp_s: float) -> float:

@@ -15,6 +15,7 @@ from firmware_host import protocol
 from firmware_host.playback import TrajectoryPlayback
 from firmware_host.setpoints import Setpoint
 from firmware_host.timescale import (
+    MAX_CATCH_UP_S,
     latest_authority_s,
     path_time,
     path_time_acceleration,
@@ -267,8 +268,9 @@ def test_path_time_ramp_properties():
 
 
 @pytest.mark.timeout(30)
-@pytest.mark.parametrize("quick", [False, True], ids=["stop ramp", "quick ramp of an e-stop"])
-def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot, quick):
+@pytest.mark.parametrize(("quick", "late_s"), [(False, 0.0), (True, 0.0), (True, MAX_CATCH_UP_S)],
+                         ids=["stop ramp", "quick ramp of an e-stop", "quick ramp, one truck caught up late"])
+def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot, quick, late_s):
     target = np.array([6.0, 2.0, 4.0])
     config = PlannerConfig(limits=LIMITS, stop_decel_mps2=0.3, quick_stop_decel_mps2=0.6)
     limits = winch_limits(paper_robot, max_accel_mps2=0.8)
@@ -285,17 +287,24 @@ def test_stop_ramp_stays_on_the_path_within_the_limits(paper_robot, quick):
         sources.append(source)
     held = sources[0].sample(1.0)  # no authority yet: holds the first sample
     assert held.length_m == pytest.approx(plan.lengths_m[0, 0]) and held.rate_mps == 0.0
-    for source in sources:
+    for index, source in enumerate(sources):
         source.grant(authority + 1.0, plan.ramp_s, now_s=0.0)
-        source.grant(authority, ramp_s, now_s=0.1)  # pulled in, with the quick ramp or the same one
+        # pulled in, with the quick ramp or the same one; the first truck hears it late_s after its instant
+        source.grant(authority, ramp_s, now_s=authority + late_s if index == 0 else 0.1)
     samples = np.array([[(s.length_m, s.rate_mps) for s in (source.sample(float(t)) for source in sources)]
                         for t in wall])
     lengths, rates = samples[:, :, 0], samples[:, :, 1]
     positions = forward_kinematics(paper_robot, lengths).position_m
-    assert np.max(distance_to_line(positions, START, target)) < 1e-6  # every truck on the same path
+    off_path_m = distance_to_line(positions, START, target)
+    assert off_path_m[-1] < 1e-6  # at rest on the path
+    # Every truck on the same path, or one whose path time departs by at most 3/16 of its lateness (its
+    # cable that much off, which this geometry maps to a little more at the platform; ramped
+    # from when it heard, without catching up, it would rest ~speed * late_s further on).
+    assert np.max(off_path_m) < 1e-6 + 2.0 * LIMITS.speed_mps * late_s * 3 / 16
     speed = np.gradient(np.linalg.norm(positions - START, axis=1), wall)
     assert speed[-1] == pytest.approx(0.0, abs=1e-6)
-    assert np.max(np.abs(np.gradient(speed, wall))) <= decel_mps2 * 1.02  # the ramp's deceleration
+    if not late_s:
+        assert np.max(np.abs(np.gradient(speed, wall))) <= decel_mps2 * 1.02  # the ramp's deceleration
     cable_accel = np.gradient(rates, wall, axis=0)
     assert np.max(np.abs(cable_accel)) <= 0.8 * 1.01
     assert plan.ramp_s == pytest.approx(1.5 * LIMITS.speed_mps / 0.3)

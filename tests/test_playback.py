@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from firmware_host.playback import PlaybackError, TrajectoryPlayback
-from firmware_host.timescale import path_time
+from firmware_host.timescale import MAX_CATCH_UP_S, path_time
 
 STEP_S = 0.01
 DURATION_S = 4.0
@@ -76,11 +76,43 @@ def test_extensions_after_the_ramp_began_are_ignored():
     assert playback2.authority_until_s == 105.0
 
 
-def test_pull_in_to_the_past_is_clamped_to_now():
+def _nominal_rate_mps(t_s: float) -> float:
+    nominal, _ = _playback(100.0, 30.0, 2.0)
+    nominal.grant(until_s=200.0, ramp_s=0.6, now_s=99.9)
+    return nominal.sample(t_s).rate_mps
+
+
+def _pulled_in(until_s: float, ramp_s: float, heard_s: float) -> TrajectoryPlayback:
     playback, _ = _playback(100.0, 30.0, 2.0)
     playback.grant(until_s=110.0, ramp_s=0.6, now_s=99.9)
-    playback.grant(until_s=101.0, ramp_s=0.6, now_s=101.5)
-    assert playback.authority_until_s == 101.5
+    playback.grant(until_s=until_s, ramp_s=ramp_s, now_s=heard_s)
+    return playback
+
+
+@pytest.mark.parametrize("late_s", [0.004, 0.01, MAX_CATCH_UP_S])
+def test_a_pull_in_heard_late_is_caught_up_and_rests_where_the_others_do(late_s):
+    on_time = _pulled_in(101.0, 0.5, heard_s=100.99)
+    late = _pulled_in(101.0, 0.5, heard_s=101.0 + late_s)
+    assert late.authority_until_s == 101.0 + late_s  # ramps from when it heard, shorter
+    times = np.arange(101.0, 101.6, 0.001)
+    gap_m = max(abs(late.sample(t).length_m - on_time.sample(t).length_m) for t in times)
+    peak_rate_mps = _nominal_rate_mps(101.25)  # the highest it passes through in this stop
+    # Path times at most 3/16 of the lateness apart on the way (timescale), none at rest.
+    assert gap_m <= peak_rate_mps * 3 / 16 * late_s * 1.01
+    assert gap_m > peak_rate_mps * late_s / 16  # it did ramp differently
+    assert late.sample(101.6).length_m == pytest.approx(on_time.sample(101.6).length_m, abs=1e-9)
+    assert late.finished(101.5) and on_time.finished(101.5)
+    ramped_from_now = _pulled_in(101.0 + late_s, 0.5, heard_s=101.0 + late_s)  # what it did before
+    rest_gap_m = ramped_from_now.sample(101.6).length_m - on_time.sample(101.6).length_m
+    assert rest_gap_m == pytest.approx(_nominal_rate_mps(101.25 + late_s / 2) * late_s, rel=0.01)
+
+
+def test_a_pull_in_heard_too_late_is_caught_up_only_in_part():
+    on_time = _pulled_in(101.0, 0.5, heard_s=100.99)
+    late = _pulled_in(101.0, 0.5, heard_s=101.04)
+    rest_gap_m = late.sample(101.6).length_m - on_time.sample(101.6).length_m
+    uncaught_s = 0.04 - MAX_CATCH_UP_S  # it rests this much path time further on
+    assert rest_gap_m == pytest.approx(_nominal_rate_mps(101.25 + uncaught_s / 2) * uncaught_s, rel=0.01)
 
 
 def test_a_pull_in_may_shorten_the_ramp_and_nothing_else_may():
