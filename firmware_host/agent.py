@@ -87,7 +87,8 @@ class TruckAgent:
         store = HomingStore(config.state_dir, config.truck_id)
         self.links = {name: DriveLink(self.network, winch, config, self.clock)
                       for name, winch in config.winches.items()}
-        self.executors = {name: WinchExecutor(link, store, self.sdo_worker, self.clock.now)
+        self.fault_latched = threading.Event()  # set when any winch latches a fault; its reporter clears it
+        self.executors = {name: WinchExecutor(link, store, self.sdo_worker, self.clock.now, self.fault_latched)
                           for name, link in self.links.items()}
         self.loop = ControlLoop(self.network, list(self.executors.values()), 1.0 / config.cycle_hz, self.clock,
                                 config.host_node_id, config.host_heartbeat_period_s,

@@ -80,8 +80,9 @@ class WinchExecutor:
     """Cycle logic and API of one winch. API methods may be called from any thread."""
 
     def __init__(self, link: DriveLink, store: HomingStore, sdo_worker: concurrent.futures.Executor,
-                 now: Callable[[], float]) -> None:
+                 now: Callable[[], float], fault_latched: threading.Event | None = None) -> None:
         self.link = link
+        self._fault_latched = fault_latched  # set on every new fault (the fleet link publishes it at once)
         self.winch = link.winch
         self.model = link.model
         self.store = store
@@ -349,6 +350,8 @@ class WinchExecutor:
         if trip.guard in _TORQUELESS_GUARDS:
             reaction = "brake_disable"  # the drive has no torque left: only the brake holds the load
         self.fault = Fault(trip.guard, trip.reason, reaction, t_s)
+        if self._fault_latched is not None:
+            self._fault_latched.set()
         log.warning("winch %s: FAULT %s -> %s: %s", self.winch.name, trip.guard, reaction, trip.reason)
         if self.mode is Mode.OFF or self.mode is Mode.RESETTING:
             self._set_mode(Mode.OFF)

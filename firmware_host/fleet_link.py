@@ -4,7 +4,8 @@
 
 - a liveliness token on ``rdcr/<site>/truck/<id>/presence`` and a ``Presence`` heartbeat carrying the
   winch limits of the truck file;
-- ``Telemetry`` of every winch at ``telemetry_period_s`` and a ``Fault`` message on every change;
+- ``Telemetry`` of every winch at ``telemetry_period_s`` and a ``Fault`` message on every change (a newly
+  latched fault at once, with telemetry: the coordinator stops the fleet on it);
 - a clock queryable answering ``ClockRequest`` with the truck clock's receive and reply times;
 - with a ``[gnss]`` receiver in the truck file, its averaged pole-top fix (``GnssFix``) every period;
 - the command subscriber: every payload goes through ``CommandVerifier`` (signature, freshness,
@@ -40,6 +41,7 @@ from firmware_host.zenoh_session import open_session, undeclare_all
 log = logging.getLogger(__name__)
 
 DEFAULT_TELEMETRY_PERIOD_S = 0.04
+_STOP_CHECK_S = 0.1  # the report loop notices close() within this
 
 
 class TruckFleetLink:
@@ -169,11 +171,23 @@ class TruckFleetLink:
                 self._put("fault", p.Fault(self.truck, status.winch, code, text or "fault cleared", bool(text)))
 
     def _report_loop(self) -> None:
-        next_presence_s = self.clock.now() + self.heartbeat_period_s
-        while not self._stopping.wait(self.telemetry_period_s):
+        """Telemetry every period, presence every heartbeat; a newly latched fault at once (with telemetry)."""
+        now_s = self.clock.now()
+        next_telemetry_s, next_presence_s = now_s + self.telemetry_period_s, now_s + self.heartbeat_period_s
+        while not self._stopping.is_set():
+            faulted = self.agent.fault_latched.wait(min(_STOP_CHECK_S, max(0.0, next_telemetry_s - self.clock.now())))
+            if self._stopping.is_set():
+                return
             try:
+                now_s = self.clock.now()
+                if faulted:
+                    self.agent.fault_latched.clear()
+                elif now_s < next_telemetry_s:
+                    continue
+                if now_s >= next_telemetry_s:
+                    next_telemetry_s = max(next_telemetry_s + self.telemetry_period_s, now_s)
                 self._publish_telemetry()
-                if self.clock.now() >= next_presence_s:
+                if now_s >= next_presence_s:
                     next_presence_s += self.heartbeat_period_s
                     self._publish_presence()
             except (zenoh.ZError, p.ProtocolError, ValueError) as error:

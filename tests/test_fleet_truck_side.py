@@ -49,6 +49,7 @@ class TruckSide:
     outbox: p.Outbox
     clock: Clock
     faults: list[p.Fault]
+    keyring: object
 
     def send(self, truck: str, body) -> None:
         key = p.truck_key(SITE, truck, "command")
@@ -100,7 +101,7 @@ def truck_side(paper_robot, tmp_path):
             links[config.truck_id] = TruckFleetLink(agent, session, SITE, keyring)
             links[config.truck_id].start()
         outbox = p.Outbox("coordinator", keyring=keyring, clock=clock.now)
-        side = TruckSide(paper_robot, world, agents, links, coordinator, outbox, clock, faults)
+        side = TruckSide(paper_robot, world, agents, links, coordinator, outbox, clock, faults, keyring)
         def model_told() -> bool:
             # As the coordinator does: repeat until each truck runs the model (a put made before the
             # truck's subscription has reached the hub is not delivered).
@@ -194,3 +195,18 @@ def test_forged_and_wrong_model_commands_move_nothing(truck_side, tmp_path):
     time.sleep(0.5)
     assert np.linalg.norm(np.asarray(truck_side.world.plant_report()["position_m"]) - START) < 2e-3
     assert not truck_side.links["t1"].playbacks and not truck_side.links["t2"].playbacks
+
+
+@pytest.mark.timeout(60)
+def test_a_latched_fault_is_published_at_once_not_at_the_next_telemetry(truck_side):
+    side = truck_side
+    previous = side.links["t1"]
+    previous.close()
+    link = TruckFleetLink(side.agents["t1"], previous.session, SITE, side.keyring, telemetry_period_s=30.0)
+    side.links["t1"] = link  # closed by the fixture
+    link.start()
+    side.world.world.inject("t1", "w1", "drive_fault", code=0x2310)
+    _wait_for(lambda: any(f.truck == "t1" and f.active for f in side.faults), 10.0, "t1's fault, well before "
+              "its next telemetry in 30 s")
+    fault = next(f for f in side.faults if f.truck == "t1")
+    assert fault.winch == "w1" and "2310" in fault.message.lower()
