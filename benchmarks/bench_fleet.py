@@ -1,11 +1,13 @@
 """Benchmark of the whole fleet on the multi-process HIL: tracking, stops, latencies, clocks and stalls.
 
     python -m benchmarks.bench_fleet [--seconds 180] [--cycle-hz 250] [--plant-hz 250] [--agent-priority 20]
-                                     [--clock-bound-ms 1]
+                                     [--coordinator-priority 10] [--clock-bound-ms 1]
 
 Three truck agents, the coordinator and the world (drives + plant) run as their own processes on real
-Zenoh over loopback, the trucks' clocks skewed (t2 +50 ms/+80 ppm, t3 -50 ms/-60 ppm). Everything about
-where the platform went is read from the plant's log (the physical truth), never from the estimate:
+Zenoh over loopback (the world SCHED_FIFO 30, the agents' cycles 20, the coordinator 10, as on a site
+whose computers run them as real-time services; here five machines share two cores), the trucks' clocks
+skewed (t2 +50 ms/+80 ppm, t3 -50 ms/-60 ppm). Everything about where the platform went is read from the
+plant's log (the physical truth), never from the estimate:
 
 - plan latency: the move request's round trip at the client (planning, chunking and the first chunks and
   authority sent before the reply) and the service's own planning time (``plan_s`` of the reply);
@@ -344,13 +346,13 @@ def format_report(report: dict[str, Any]) -> str:
 
 
 def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock_bound_ms: float,
-        workdir: Path, agent_priority: int | None = None) -> dict[str, Any]:
+        workdir: Path, agent_priority: int | None = None, coordinator_priority: int | None = None) -> dict[str, Any]:
     """Run the benchmark on a new fleet; every process ends before it returns."""
     began = time.monotonic()
     fleet = HilFleet(EXAMPLES / "paper-triangle.toml", [EXAMPLES / f"truck-t{i}.toml" for i in (1, 2, 3)],
                      EXAMPLES / "site-paper.toml", workdir, START_M, CLOCK_OFFSETS_S, CLOCK_DRIFTS_PPM,
                      cycle_hz=cycle_hz, plant_hz=plant_hz, max_clock_uncertainty_ms=clock_bound_ms, max_speed_mps=1.0,
-                     agent_realtime_priority=agent_priority)
+                     agent_realtime_priority=agent_priority, coordinator_realtime_priority=coordinator_priority)
     with fleet:
         client = CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0, sender="bench",
                                       keyring=load_keyring(fleet.key_path))
@@ -416,6 +418,7 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
         "notes": bench.notes,
     }
     return {"cycle_hz": cycle_hz, "plant_hz": plant_hz, "clock_bound_ms": clock_bound_ms,
+            "agent_priority": agent_priority, "coordinator_priority": coordinator_priority,
             "wall_s": time.monotonic() - began, "trials": [t.as_dict() for t in trials], "summary": summary,
             "workdir": str(workdir)}
 
@@ -428,6 +431,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plant-hz", type=float, default=250.0, help="plant step rate (default %(default)s)")
     parser.add_argument("--agent-priority", type=int, default=20,
                         help="SCHED_FIFO priority of the agents' control cycles, 0 for none (default %(default)s)")
+    parser.add_argument("--coordinator-priority", type=int, default=10,
+                        help="SCHED_FIFO priority of the coordinator, 0 for none (default %(default)s)")
     parser.add_argument("--min-trials", type=int, default=3, help="e-stop and fault trials at least (default 3)")
     parser.add_argument("--clock-bound-ms", type=float, default=1.0,
                         help="the coordinator's clock bound to start a move (default the field's %(default)s ms)")
@@ -435,7 +440,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="rdcr-bench-fleet-"))
     report = run(args.seconds, args.cycle_hz, args.plant_hz, args.min_trials, args.clock_bound_ms, workdir,
-                 args.agent_priority or None)
+                 args.agent_priority or None, args.coordinator_priority or None)
     print(format_report(report))
     print(f"results: {write_results('fleet', [], extra=report)}")
 

@@ -89,6 +89,7 @@ class HilFleet:
     cycle_hz: float = 100.0
     plant_hz: float = 100.0
     agent_realtime_priority: int | None = None  # SCHED_FIFO of the agents' control cycles (the world's is 30)
+    coordinator_realtime_priority: int | None = None  # SCHED_FIFO of the coordinator (rdcr-coordinator's option)
     max_clock_uncertainty_ms: float = 1.0  # the coordinator's bound to start a move (the field's 1 ms)
     tether_agent: str | None = None  # the end-effector's tether agent (its truck file among truck_paths)
     max_speed_mps: float | None = None  # the coordinator's speed limit (None: its default)
@@ -189,6 +190,8 @@ class HilFleet:
             "--max-clock-uncertainty-ms", str(self.max_clock_uncertainty_ms),
             *([] if self.tether_agent is None else ["--tether-agent", self.tether_agent]),
             *([] if self.max_speed_mps is None else ["--max-speed-mps", str(self.max_speed_mps)]),
+            *([] if self.coordinator_realtime_priority is None
+              else ["--realtime-priority", str(self.coordinator_realtime_priority)]),
         ])
         self._wait_for_log(coordinator, "ready on", timeout_s)
         coordinator_port = int(self.endpoint.rsplit(":", 1)[1])

@@ -56,7 +56,7 @@ class ServiceProcess:
 
     def __init__(self, endpoint: str, keys: Path, state_dir: Path, *, robot: Path = ROBOT_FILE,
                  site: Path = SITE_FILE, audit_log: Path | None = None, max_clock_uncertainty_ms: float = 10.0,
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, options: list[str] | None = None) -> None:
         self.endpoint = endpoint
         self.keys = keys  # the site key file (it also signs operator requests)
         self.audit_log = audit_log or state_dir / "audit.jsonl"
@@ -64,7 +64,7 @@ class ServiceProcess:
                    "--keys", str(keys), "--listen", endpoint, "--state-dir", str(state_dir),
                    "--audit-log", str(self.audit_log), "--log-level", "warning",
                    # A loaded 2-core machine: the clock-sync bound is ~1 ms, with spikes of several ms under load.
-                   "--max-clock-uncertainty-ms", str(max_clock_uncertainty_ms)]
+                   "--max-clock-uncertainty-ms", str(max_clock_uncertainty_ms), *(options or [])]
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                         cwd=ROOT, env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
         self._ready = threading.Event()

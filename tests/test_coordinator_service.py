@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import resource
 import socket
 from pathlib import Path
 
@@ -158,6 +160,29 @@ def test_estop_latches_across_restart_and_sigterm_exits_zero(tmp_path: Path):
         assert second.stop() == 0
     finally:
         second.kill()
+
+
+def _may_take_realtime(priority: int) -> bool:
+    return os.geteuid() == 0 or resource.getrlimit(resource.RLIMIT_RTPRIO)[0] >= priority
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.skipif(not _may_take_realtime(3), reason="needs root or an RLIMIT_RTPRIO of at least 3")
+def test_realtime_priority_covers_every_thread_zenoh_included(tmp_path: Path):
+    generate_key_file(tmp_path / "keys.toml", "k1")
+    service = ServiceProcess(free_tcp_endpoint(), tmp_path / "keys.toml", tmp_path / "state",
+                             options=["--realtime-priority", "3"])
+    try:
+        with CoordinatorClient(service.endpoint, SITE_NAME, timeout_s=10.0) as client:
+            assert client.request(p.StatusRequest()).ok  # serving, Zenoh's threads all started
+        threads = [int(task.name) for task in Path(f"/proc/{service.process.pid}/task").iterdir()]
+        assert len(threads) > 5
+        policies = {thread: os.sched_getscheduler(thread) for thread in threads}
+        assert set(policies.values()) == {os.SCHED_FIFO}, policies
+        assert {os.sched_getparam(thread).sched_priority for thread in threads} == {3}
+        assert service.stop() == 0
+    finally:
+        service.kill()
 
 
 @pytest.mark.timeout(30)
