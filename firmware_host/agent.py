@@ -27,7 +27,7 @@ from firmware_host.blackbox import BlackBox
 from firmware_host.canbus import BusUnavailable, open_bus
 from firmware_host.clock import Clock
 from firmware_host.config import TruckConfig, TruckConfigError, load_truck_config
-from firmware_host.control_loop import ControlLoop, ErrorFrameListener, enter_realtime
+from firmware_host.control_loop import ControlLoop, ErrorFrameListener, realtime_threads
 from firmware_host.drive import CanNetwork, DriveError, DriveLink
 from firmware_host.executor import Mode, MotionRefused, WinchExecutor, WinchStatus
 from firmware_host.keys import KeyFileError
@@ -104,16 +104,8 @@ class TruckAgent:
     def _connect(self) -> None:
         """Start the notifier; with a real-time priority its thread gets it too: a best-effort thread
         holding the GIL while preempted would stall the real-time cycle (priority inversion)."""
-        restore = None
-        if self.config.realtime_priority is not None:
-            restore = os.sched_getscheduler(0), os.sched_getparam(0)
-            if not enter_realtime(self.config.realtime_priority):
-                restore = None
-        try:
+        with realtime_threads(self.config.realtime_priority):
             self.network.connect()
-        finally:
-            if restore is not None:
-                os.sched_setscheduler(0, *restore)
 
     def _describe_bus(self) -> str:
         return f"{self.config.bus.interface} {self.config.bus.channel}"

@@ -8,6 +8,7 @@ period. Late wake-ups are counted as missed cycles (the schedule skips ahead, ne
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
@@ -16,6 +17,7 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator
 
 import can
 
@@ -38,6 +40,22 @@ def enter_realtime(priority: int) -> bool:
         log.warning("no real-time priority %d (%s): running best-effort", priority, error)
         return False
     return True
+
+
+@contextlib.contextmanager
+def realtime_threads(priority: int | None) -> Iterator[None]:
+    """Within the block the calling thread is SCHED_FIFO ``priority`` (None: unchanged), so the threads it
+    starts there inherit it; its own scheduling is restored after. Best effort, like ``enter_realtime``."""
+    restore = None
+    if priority is not None:
+        restore = os.sched_getscheduler(0), os.sched_getparam(0)
+        if not enter_realtime(priority):
+            restore = None
+    try:
+        yield
+    finally:
+        if restore is not None:
+            os.sched_setscheduler(0, *restore)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -30,6 +30,7 @@ import zenoh
 
 from firmware_host import protocol as p
 from firmware_host.agent import TruckAgent
+from firmware_host.control_loop import realtime_threads
 from firmware_host.drive import DriveError
 from firmware_host.executor import MotionRefused, WinchStatus
 from firmware_host.gnss import GnssError, measure_position
@@ -324,11 +325,15 @@ class TruckFleetLink:
 
 
 def join_fleet(agent: TruckAgent, connect: list[str], site: str, key_file: str) -> TruckFleetLink:
-    """Open the Zenoh session to the coordinator and start the fleet link of a started agent."""
+    """Open the Zenoh session to the coordinator and start the fleet link of a started agent. With a
+    real-time priority in the truck file, Zenoh's threads and the link's get it too: commands (an e-stop)
+    are then not held up by a loaded computer, and none of them holds the GIL while preempted, which
+    would stall the real-time cycle."""
     keyring = load_keyring(key_file)
-    session = open_session(connect=connect, mode="client")  # the coordinator is the site's hub
-    link = TruckFleetLink(agent, session, site, keyring)
-    link.owns_session = True
-    link.start()
+    with realtime_threads(agent.config.realtime_priority):
+        session = open_session(connect=connect, mode="client")  # the coordinator is the site's hub
+        link = TruckFleetLink(agent, session, site, keyring)
+        link.owns_session = True
+        link.start()
     log.info("truck %s joined site %s via %s", agent.config.truck_id, site, ", ".join(connect))
     return link

@@ -8,8 +8,9 @@ Binds 127.0.0.1 only.
 
 ``python -m hil.link_proxy --target PORT --link NAME ...`` runs one proxy per link in a process of its
 own (forwarding must not wait for the GIL of a busy test process: that staggered the coordinator's
-messages to the trucks by 10-15 ms each) and takes ``{"link": NAME, "mode": "cut"}`` requests on stdin;
-``RemoteLink`` drives one of them like a ``LinkProxy``.
+messages to the trucks by 10-15 ms each), SCHED_FIFO like the world, just below it (``--realtime-priority``),
+and takes ``{"link": NAME, "mode": "cut"}`` requests on stdin; ``RemoteLink`` drives one of them like a
+``LinkProxy``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import enum
 import json
 import select
 import socket
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -28,8 +28,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from hil.json_lines import serve_requests
+from hil.world import add_realtime_argument, enter_world_process
 
 _CHUNK_BYTES = 65536
+LINK_REALTIME_PRIORITY = 25  # the radio: hardware like the world's drives (30), above the agents' cycles
 _POLL_S = 0.02
 
 
@@ -207,8 +209,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m hil.link_proxy", description="HIL link proxies")
     parser.add_argument("--target", type=int, required=True, help="the port every link forwards to (127.0.0.1)")
     parser.add_argument("--link", action="append", required=True, help="a link's name (repeatable)")
+    add_realtime_argument(parser, default=LINK_REALTIME_PRIORITY)
     args = parser.parse_args(argv)
-    sys.setswitchinterval(0.0005)  # a pump thread waiting for the GIL delays every byte it forwards
+    enter_world_process(args.realtime_priority)  # it stands for the radio, hardware like the drives: a pump
+    # thread preempted or waiting for the GIL delays every byte it forwards
     proxies = {name: LinkProxy(args.target) for name in args.link}
     print(json.dumps({"endpoints": {name: proxy.endpoint for name, proxy in proxies.items()}}), flush=True)
     try:

@@ -121,10 +121,10 @@ def enter_world_process(realtime_priority: int) -> None:
         enter_realtime(realtime_priority)
 
 
-def add_realtime_argument(parser: argparse.ArgumentParser) -> None:
-    """The ``--realtime-priority`` option of a world process."""
-    parser.add_argument("--realtime-priority", type=int, default=DEFAULT_REALTIME_PRIORITY, choices=range(100),
-                        metavar="0-99", help="SCHED_FIFO priority of the emulated drives and the plant, 0 for "
+def add_realtime_argument(parser: argparse.ArgumentParser, default: int = DEFAULT_REALTIME_PRIORITY) -> None:
+    """The ``--realtime-priority`` option of a world process (the drives and the plant, or the link proxies)."""
+    parser.add_argument("--realtime-priority", type=int, default=default, choices=range(100),
+                        metavar="0-99", help="SCHED_FIFO priority of every thread of this emulated hardware, 0 for "
                         "best effort (default %(default)s)")
 
 
