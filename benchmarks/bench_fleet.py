@@ -25,6 +25,8 @@ plant's log (the physical truth), never from the estimate:
 - clock-offset error: the coordinator's estimate against a direct exchange of the benchmark with each
   truck's clock (over loopback, lowest of 30 round trips, which brackets the truth within half its delay);
 - stalls: the worst gap between plant steps (the world process stalled), for every phase, and the p99 gap;
+  each agent's control cycle since its start (cycles, missed, p99 period error, worst stall: its last
+  status line);
 - cost: the CPU time of the world process per plant step (its drive hosts included) and of each agent
   per control cycle, over the trials, with each process's share of one core.
 
@@ -312,6 +314,20 @@ class CostMeter:
                                                   float(np.percentile(gaps_ms, 99)), float(gaps_ms.max())]}
 
 
+def agent_cycles(fleet: HilFleet) -> dict[str, dict[str, float]]:
+    """Each agent's control-cycle timing since its start, from the last status line it printed."""
+    cycles = {}
+    for name, process in fleet.processes.items():
+        if name.startswith("agent-"):
+            lines = [line for line in process.log_path.read_text().splitlines() if line.startswith('{"truck"')]
+            if lines:
+                cycle = json.loads(lines[-1])["cycle"]
+                cycles[name] = {"cycles": cycle["cycles"], "missed": cycle["missed"],
+                                "p99_error_ms": cycle["p99_error_s"] * 1e3,
+                                "worst_stall_ms": cycle["worst_stall_s"] * 1e3}
+    return cycles
+
+
 def _stats_ms(values: list[float]) -> dict[str, float | int | None]:
     if not values:
         return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
@@ -406,7 +422,7 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
         "clock offset error": clock,
         "worst plant step gap ms": max(t.worst_plant_gap_s for t in trials) * 1e3,
         "cost": costs,
-        "agent worst stall": "not reported by the agents over the fleet link",
+        "agent cycles since start": agent_cycles(bench.fleet),
         "goals": {
             "deviation RMS < 2 mm @1 m/s incl. stops": deviation_1["rms_mm"] < GOALS["deviation_rms_mm"],
             "deviation p99 < 5 mm @1 m/s incl. stops": deviation_1["p99_mm"] < GOALS["deviation_p99_mm"],

@@ -54,3 +54,5 @@ def test_agent_runs_holds_and_reports(tmp_path: Path, capsys: pytest.CaptureFixt
     assert done.value.code == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert lines and lines[-1]["winches"][0]["mode"] == "running"
+    cycle = lines[-1]["cycle"]
+    assert cycle["cycles"] > 0 and 0 <= cycle["missed"] <= cycle["cycles"] and cycle["worst_stall_s"] >= 0
