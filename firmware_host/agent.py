@@ -189,12 +189,12 @@ def _close_within(close: Callable[[], None], limit_s: float, what: str) -> None:
 
 
 def status_json(agent: TruckAgent) -> str:
-    """One JSON line of the truck's status and of its control cycle's timing since the start."""
-    cycle = agent.loop.stats()
+    """One JSON line of the truck's status and of its control cycle since the start."""
+    cycles, missed, worst_stall_s = agent.loop.counts()
     return json.dumps({"truck": agent.config.truck_id, "t_s": round(agent.clock.now(), 3),
                        "winches": [dataclasses.asdict(s) for s in agent.status()],
-                       "cycle": {"period_s": cycle.period_s, "cycles": cycle.cycles, "missed": cycle.missed,
-                                 "p99_error_s": cycle.p99_error_s, "worst_stall_s": cycle.worst_stall_s}})
+                       "cycle": {"period_s": agent.loop.period_s, "cycles": cycles, "missed": missed,
+                                 "worst_stall_s": worst_stall_s}})
 
 
 def status_line(agent: TruckAgent) -> str:

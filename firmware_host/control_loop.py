@@ -171,8 +171,14 @@ class ControlLoop:
                 self._cycles += 1
             deadline += self.period_s
 
+    def counts(self) -> tuple[int, int, float]:
+        """Cycles run, cycles missed and the worst stall (s) since start: cheap, for a periodic status (``stats``
+        sorts the whole period history: seconds of it would hold up the cycle)."""
+        with self._lock:
+            return self._cycles, self._missed, self._worst_stall_s
+
     def stats(self) -> CycleStats:
-        """Timing statistics since start."""
+        """Timing statistics since start (sorts the period history while the cycle waits: for benchmarks)."""
         with self._lock:
             errors = sorted(abs(p - self.period_s) for p in self._periods)
             elapsed = (self._last_s or self._started_s) - self._started_s
