@@ -13,7 +13,8 @@ plant's log (the physical truth), never from the estimate:
   authority sent before the reply) and the service's own planning time (``plan_s`` of the reply);
 - path deviation (RMS / p99 / max) from the straight segment, during moves at 0.5 and 1 m/s and during
   each kind of stop at 1 m/s: operator stop, e-stop, drive fault, link cut, coordinator SIGKILL (from the
-  move's start until the platform rests);
+  move's start until the platform rests); pooled over every plant step of a set of trials, with the worst
+  single trial's p99 and the stalls behind it;
 - stop latency: request / injection -> every truck's winch decelerating. E-stop: each truck ramps from the
   coordinator's pull-in instant (its log line + ``quick_stop_lead_s``) or, if it hears later, from the
   instant it latches the e-stop (its agent's log line, 1 ms resolution); its next control cycle samples the
@@ -24,9 +25,10 @@ plant's log (the physical truth), never from the estimate:
   cycle: too coarse to time a smooth ramp's onset to a few ms.);
 - clock-offset error: the coordinator's estimate against a direct exchange of the benchmark with each
   truck's clock (over loopback, lowest of 30 round trips, which brackets the truth within half its delay);
-- stalls: the worst gap between plant steps (the world process stalled), for every phase, and the p99 gap;
-  each agent's control cycle since its start (cycles, missed, p99 period error, worst stall: its last
-  status line);
+- stalls: the worst gap between plant steps (the world process stalled) and the longest freeze of a moving
+  cable while the plant stepped on (its drive got no setpoint: an agent or slcan pty stall), for every
+  phase, and the p99 gap;
+  each agent's control cycle since its start (cycles, missed, worst stall: its last status line);
 - cost: the CPU time of the world process per plant step (its drive hosts included) and of each agent
   per control cycle, over the trials, with each process's share of one core.
 
@@ -34,7 +36,7 @@ Goals: path deviation < 2 mm RMS and < 5 mm p99 at 1 m/s including the fleet's s
 e-stop, coordinator loss, link cut; a drive fault, whose winch stops alone, is reported apart); clock-offset
 error < 1 ms; e-stop to every winch decelerating p99 < 20 ms. The trials of e-stop and fault repeat while
 ``--seconds`` lasts (at least ``--min-trials`` each; the fixed phases come first whatever the budget,
-2-4 minutes); p99 of fewer than 100 trials is their maximum.
+2-4 minutes); a latency p99 of fewer than 100 trials is their maximum.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
 from firmware_host.keys import load_keyring
 from hil.fleet import HilFleet, all_present, bring_up, start_move, status, wait_move_end, wait_ready, wait_status
-from hil.measure import Deviation, PlantLog, deviation_stats
+from hil.measure import Deviation, PlantLog, deviation_stats, distance_to_polyline
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
@@ -121,6 +123,8 @@ class Trial:
     plan_round_trip_s: float
     plan_s: float
     worst_plant_gap_s: float
+    worst_freeze_s: float  # the longest a moving cable stood still (its drive got no setpoint)
+    deviation_m: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))  # every plant step's
     latency_s: float | None = None  # event -> every truck's winch decelerating
     truck_latency_s: list[float | None] = field(default_factory=list)
     state: str = ""
@@ -129,7 +133,7 @@ class Trial:
     def as_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "speed_mps": self.speed_mps, **self.deviation.as_mm(),
                 "plan_round_trip_ms": self.plan_round_trip_s * 1e3, "plan_ms": self.plan_s * 1e3,
-                "worst_plant_gap_ms": self.worst_plant_gap_s * 1e3,
+                "worst_plant_gap_ms": self.worst_plant_gap_s * 1e3, "worst_freeze_ms": self.worst_freeze_s * 1e3,
                 "latency_ms": None if self.latency_s is None else self.latency_s * 1e3,
                 "truck_latency_ms": [None if v is None else v * 1e3 for v in self.truck_latency_s],
                 "state": self.state, "reason": self.reason}
@@ -217,7 +221,8 @@ class FleetBench:
         records = self.log.since(mark)
         segment = np.vstack([np.array(reply.data["start_m"]), target])
         result = Trial(kind, speed_mps, deviation_stats(records.position_m, segment), round_trip_s,
-                       reply.data["plan_s"], records.worst_gap_s(), state=state, reason=reason)
+                       reply.data["plan_s"], records.worst_gap_s(), records.worst_freeze_s(),
+                       distance_to_polyline(records.position_m, segment), state=state, reason=reason)
         if event_s is not None and latency is not None:
             result.latency_s, result.truck_latency_s = latency(event_s)
         if recover is not None:
@@ -323,7 +328,6 @@ def agent_cycles(fleet: HilFleet) -> dict[str, dict[str, float]]:
             if lines:
                 cycle = json.loads(lines[-1])["cycle"]
                 cycles[name] = {"cycles": cycle["cycles"], "missed": cycle["missed"],
-                                "p99_error_ms": cycle["p99_error_s"] * 1e3,
                                 "worst_stall_ms": cycle["worst_stall_s"] * 1e3}
     return cycles
 
@@ -336,12 +340,16 @@ def _stats_ms(values: list[float]) -> dict[str, float | int | None]:
             "max_ms": float(array.max())}
 
 
-def _pooled_deviation(trials: list[Trial]) -> dict[str, float]:
-    """RMS over every sample of the trials, worst p99 and max."""
-    samples = sum(t.deviation.samples for t in trials)
-    rms = np.sqrt(sum(t.deviation.rms_m**2 * t.deviation.samples for t in trials) / samples)
-    return {"rms_mm": float(rms * 1e3), "p99_mm": max(t.deviation.p99_m for t in trials) * 1e3,
-            "max_mm": max(t.deviation.max_m for t in trials) * 1e3, "trials": len(trials)}
+def _pooled_deviation(trials: list[Trial]) -> dict[str, Any]:
+    """RMS and p99 over every plant step of the trials, the worst trial's p99, the max and the stalls
+    behind the worst trial (its longest plant-step gap and cable freeze)."""
+    every_m = np.concatenate([t.deviation_m for t in trials])
+    worst = max(trials, key=lambda t: t.deviation.p99_m)
+    return {"rms_mm": float(np.sqrt(np.mean(every_m**2)) * 1e3), "p99_mm": float(np.percentile(every_m, 99) * 1e3),
+            "worst trial p99_mm": worst.deviation.p99_m * 1e3, "max_mm": float(every_m.max() * 1e3),
+            "worst trial": f"{worst.kind}: plant gap {worst.worst_plant_gap_s * 1e3:.1f} ms, "
+                           f"cable freeze {worst.worst_freeze_s * 1e3:.1f} ms",
+            "trials": len(trials), "samples": len(every_m)}
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -349,12 +357,12 @@ def format_report(report: dict[str, Any]) -> str:
     lines = [f"fleet HIL: 3 trucks, control cycle {report['cycle_hz']:g} Hz, plant {report['plant_hz']:g} Hz, "
              f"{report['wall_s']:.0f} s", "",
              f"{'phase':<28}{'n':>3}{'RMS mm':>9}{'p99 mm':>9}{'max mm':>9}{'latency ms p50/max':>22}"
-             f"{'plant gap ms':>14}  state"]
+             f"{'plant gap ms':>14}{'freeze ms':>11}  state"]
     for trial in report["trials"]:
         latency = "-" if trial["latency_ms"] is None else f"{trial['latency_ms']:.1f}"
         lines.append(f"{trial['kind'] + ' @' + format(trial['speed_mps'], 'g') + ' m/s':<28}{1:>3}"
                      f"{trial['rms_mm']:>9.2f}{trial['p99_mm']:>9.2f}{trial['max_mm']:>9.2f}{latency:>22}"
-                     f"{trial['worst_plant_gap_ms']:>14.1f}  {trial['state']}")
+                     f"{trial['worst_plant_gap_ms']:>14.1f}{trial['worst_freeze_ms']:>11.1f}  {trial['state']}")
     lines.append("")
     for name, value in report["summary"].items():
         lines.append(f"{name}: {json.dumps(value)}")
@@ -421,6 +429,7 @@ def run(seconds: float, cycle_hz: float, plant_hz: float, min_trials: int, clock
             [t.latency_s for t in trials if t.kind == "operator stop" and t.latency_s is not None]),
         "clock offset error": clock,
         "worst plant step gap ms": max(t.worst_plant_gap_s for t in trials) * 1e3,
+        "worst cable freeze ms": max(t.worst_freeze_s for t in trials) * 1e3,
         "cost": costs,
         "agent cycles since start": agent_cycles(bench.fleet),
         "goals": {

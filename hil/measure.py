@@ -64,6 +64,24 @@ class PlantRecords:
         """The longest time between two plant steps (a world-process stall)."""
         return float(np.max(np.diff(self.t_s))) if len(self) > 1 else 0.0
 
+    def worst_freeze_s(self, moving_m: float = 1e-4) -> float:
+        """The longest time a moving cable stood still while the plant stepped on: its drive got no new
+        setpoint (a stall of its agent or of the transport between them). A cable counts as moving when it
+        moved more than ``moving_m`` in the steps just before and just after."""
+        if len(self) < 3:
+            return 0.0
+        worst = 0.0
+        for steps in np.abs(np.diff(self.lengths_m, axis=0)).T:
+            still = np.flatnonzero(steps == 0.0)
+            if not len(still):
+                continue
+            runs = np.split(still, np.flatnonzero(np.diff(still) > 1) + 1)
+            for run in runs:
+                first, last = run[0], run[-1]
+                if first > 0 and last + 1 < len(steps) and steps[first - 1] > moving_m and steps[last + 1] > moving_m:
+                    worst = max(worst, float(self.t_s[last + 1] - self.t_s[first]))
+        return worst
+
 
 class PlantLog:
     """Reads a growing plant log from remembered byte offsets."""
