@@ -53,8 +53,8 @@ def shortest_ramp_s(ramp_s: float) -> float:
 
 def catch_up_ramp_s(ramp_s: float, late_s: float) -> float:
     """The ramp that, begun ``late_s`` after the authority time, ends where ``ramp_s`` begun on time does
-    (``late_s`` counted up to ``MAX_CATCH_UP_S``)."""
-    return ramp_s - 2.0 * min(max(late_s, 0.0), MAX_CATCH_UP_S)
+    (``late_s`` counted up to ``MAX_CATCH_UP_S``, and never so far that the ramp would halve)."""
+    return ramp_s - 2.0 * min(max(late_s, 0.0), MAX_CATCH_UP_S, ramp_s / 4.0)
 
 
 def ramp_extent_s(ramp_s: float) -> float:

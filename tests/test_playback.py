@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from firmware_host.playback import PlaybackError, TrajectoryPlayback
-from firmware_host.timescale import MAX_CATCH_UP_S, path_time
+from firmware_host.timescale import MAX_CATCH_UP_S, catch_up_ramp_s, path_time
 
 STEP_S = 0.01
 DURATION_S = 4.0
@@ -113,6 +113,14 @@ def test_a_pull_in_heard_too_late_is_caught_up_only_in_part():
     rest_gap_m = late.sample(101.6).length_m - on_time.sample(101.6).length_m
     uncaught_s = 0.04 - MAX_CATCH_UP_S  # it rests this much path time further on
     assert rest_gap_m == pytest.approx(_nominal_rate_mps(101.25 + uncaught_s / 2) * uncaught_s, rel=0.01)
+
+
+def test_catching_up_never_halves_a_short_ramp():
+    assert catch_up_ramp_s(0.5, 0.01) == pytest.approx(0.48)
+    assert catch_up_ramp_s(0.5, 1.0) == pytest.approx(0.5 - 2 * MAX_CATCH_UP_S)
+    assert catch_up_ramp_s(0.04, 0.03) == pytest.approx(0.02)  # a short ramp another sender granted
+    late = _pulled_in(101.0, 0.04, heard_s=101.03)
+    assert late.sample(101.05) is not None and late.finished(101.06)
 
 
 def test_a_pull_in_may_shorten_the_ramp_and_nothing_else_may():
