@@ -31,7 +31,7 @@ import can
 from benchmarks.common import write_results
 from firmware_host.agent import TruckAgent
 from firmware_host.config import load_truck_config
-from firmware_host.control_loop import enter_realtime
+from firmware_host.scheduling import enter_realtime
 from firmware_host.setpoints import Setpoint
 from hil.world import World
 

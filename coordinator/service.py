@@ -22,7 +22,6 @@ in (the end-effector stops on its path), then the service exits 0. docs/coordina
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import datetime
 import json
@@ -55,8 +54,8 @@ from coordinator.site import Site, load_site
 from coordinator.tether import TetherConfig, TetherControl
 from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
-from firmware_host.control_loop import enter_realtime
 from firmware_host.keys import KeyFileError, Keyring, load_keyring
+from firmware_host.scheduling import enter_realtime_process
 from firmware_host.sdnotify import ServiceNotifier
 from firmware_host.stop_signals import StopSignals
 from firmware_host.zenoh_session import undeclare_all
@@ -742,16 +741,6 @@ def _requester(payload: Any) -> str:
 # ------------------------------------------------------------------------------------ entry point
 
 
-def _enter_realtime_process(priority: int) -> None:
-    """SCHED_FIFO for this thread, the threads it starts and those already running (numpy's BLAS workers:
-    a best-effort one would hold up a real-time caller)."""
-    if not enter_realtime(priority):
-        return
-    for task in Path("/proc/self/task").iterdir():
-        with contextlib.suppress(OSError):
-            os.sched_setscheduler(int(task.name), os.SCHED_FIFO, os.sched_param(priority))
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``rdcr-coordinator`` command line."""
     parser = argparse.ArgumentParser(prog="rdcr-coordinator", description="RDCR coordinator service")
@@ -789,7 +778,7 @@ def main(argv: list[str] | None = None) -> None:
             log.warning("%s", why)
         keyring = load_keyring(args.keys)
         if args.realtime_priority:  # before Zenoh starts its threads: they inherit it
-            _enter_realtime_process(args.realtime_priority)
+            enter_realtime_process(args.realtime_priority)
         session = open_session(listen=args.listen, connect=args.connect)
     except (RdcrError, KeyFileError) as error:
         print(f"rdcr-coordinator: error: {error}", file=sys.stderr)

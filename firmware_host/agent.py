@@ -27,10 +27,11 @@ from firmware_host.blackbox import BlackBox
 from firmware_host.canbus import BusUnavailable, open_bus
 from firmware_host.clock import Clock
 from firmware_host.config import TruckConfig, TruckConfigError, load_truck_config
-from firmware_host.control_loop import ControlLoop, ErrorFrameListener, realtime_threads
+from firmware_host.control_loop import ControlLoop, ErrorFrameListener
 from firmware_host.drive import CanNetwork, DriveError, DriveLink
 from firmware_host.executor import Mode, MotionRefused, WinchExecutor, WinchStatus
 from firmware_host.keys import KeyFileError
+from firmware_host.scheduling import realtime_threads
 from firmware_host.sdnotify import ServiceNotifier
 from firmware_host.state import HomingStore
 from firmware_host.stop_signals import StopSignals

@@ -8,54 +8,25 @@ period. Late wake-ups are counted as missed cycles (the schedule skips ahead, ne
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import logging
-import os
 import statistics
 import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
 
 import can
 
 from firmware_host.clock import Clock
 from firmware_host.drive import CanNetwork
 from firmware_host.executor import WinchExecutor
+from firmware_host.scheduling import enter_realtime
 
 log = logging.getLogger(__name__)
 
 _SPIN_S = 0.0002  # sleep until this close to the deadline, then yield-spin
 _GIL_SWITCH_S = 0.0002
-
-
-def enter_realtime(priority: int) -> bool:
-    """SCHED_FIFO for the calling thread and the threads it creates from now on (what systemd's
-    CPUSchedulingPolicy=fifo gives a service). Logs and returns False when not permitted."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as error:
-        log.warning("no real-time priority %d (%s): running best-effort", priority, error)
-        return False
-    return True
-
-
-@contextlib.contextmanager
-def realtime_threads(priority: int | None) -> Iterator[None]:
-    """Within the block the calling thread is SCHED_FIFO ``priority`` (None: unchanged), so the threads it
-    starts there inherit it; its own scheduling is restored after. Best effort, like ``enter_realtime``."""
-    restore = None
-    if priority is not None:
-        restore = os.sched_getscheduler(0), os.sched_getparam(0)
-        if not enter_realtime(priority):
-            restore = None
-    try:
-        yield
-    finally:
-        if restore is not None:
-            os.sched_setscheduler(0, *restore)
 
 
 @dataclasses.dataclass(frozen=True)

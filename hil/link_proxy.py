@@ -121,9 +121,10 @@ class LinkProxy:
             except OSError:
                 _close(client)
                 continue
-            for sock in (client, upstream):  # as Zenoh's own links: without it Nagle holds a small message
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # sent right after another until
-                # the peer's delayed ACK (up to 40 ms): an e-stop right after its pull-in came 20-40 ms late
+            # No Nagle, as on Zenoh's own links: it held a small message sent right after another (an EStop
+            # right after its pull-in) until the peer's delayed ACK, 20-46 ms.
+            for sock in (client, upstream):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self._lock:
                 self._connections.append((client, upstream))
             for source, sink in ((client, upstream), (upstream, client)):

@@ -21,7 +21,7 @@ from typing import Any
 
 from firmware_host import cia402 as od
 from firmware_host.config import BusConfig, TruckConfig, WinchConfig, load_truck_config
-from firmware_host.control_loop import enter_realtime
+from firmware_host.scheduling import enter_realtime
 from firmware_host.winch import CableModel
 from hil import faults
 from hil.drive import DriveHost, EmulatedDrive, MotorParams
