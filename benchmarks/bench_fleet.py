@@ -65,7 +65,7 @@ from coordinator.zenoh_session import open_session
 from firmware_host import protocol as p
 from firmware_host.keys import load_keyring
 from hil.fleet import HilFleet, all_present, bring_up, start_move, status, wait_move_end, wait_ready, wait_status
-from hil.measure import Deviation, PlantLog, deviation_stats, distance_to_polyline
+from hil.measure import Deviation, PlantLog, distance_to_polyline
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
@@ -220,9 +220,9 @@ class FleetBench:
         self.wait_rest()
         records = self.log.since(mark)
         segment = np.vstack([np.array(reply.data["start_m"]), target])
-        result = Trial(kind, speed_mps, deviation_stats(records.position_m, segment), round_trip_s,
-                       reply.data["plan_s"], records.worst_gap_s(), records.worst_freeze_s(),
-                       distance_to_polyline(records.position_m, segment), state=state, reason=reason)
+        distances_m = distance_to_polyline(records.position_m, segment)
+        result = Trial(kind, speed_mps, Deviation.of(distances_m), round_trip_s, reply.data["plan_s"],
+                       records.worst_gap_s(), records.worst_freeze_s(), distances_m, state=state, reason=reason)
         if event_s is not None and latency is not None:
             result.latency_s, result.truck_latency_s = latency(event_s)
         if recover is not None:

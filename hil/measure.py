@@ -109,6 +109,14 @@ class Deviation:
     max_m: float
     samples: int
 
+    @classmethod
+    def of(cls, distances_m: np.ndarray) -> Deviation:
+        """RMS, p99 and max of per-step distances from the path (ValueError for none)."""
+        if len(distances_m) == 0:
+            raise ValueError("no plant steps to measure the path deviation on")
+        return cls(float(np.sqrt(np.mean(distances_m**2))), float(np.percentile(distances_m, 99)),
+                   float(np.max(distances_m)), len(distances_m))
+
     def as_mm(self) -> dict[str, float]:
         """JSON-able, in millimetres."""
         return {"rms_mm": self.rms_m * 1e3, "p99_mm": self.p99_m * 1e3, "max_mm": self.max_m * 1e3,
@@ -117,8 +125,4 @@ class Deviation:
 
 def deviation_stats(positions_m: np.ndarray, waypoints_m: np.ndarray) -> Deviation:
     """RMS, p99 and max distance of ``positions_m`` from the polyline through ``waypoints_m``."""
-    if len(positions_m) == 0:
-        raise ValueError("no plant steps to measure the path deviation on")
-    deviation = distance_to_polyline(positions_m, waypoints_m)
-    return Deviation(float(np.sqrt(np.mean(deviation**2))), float(np.percentile(deviation, 99)),
-                     float(np.max(deviation)), len(deviation))
+    return Deviation.of(distance_to_polyline(positions_m, waypoints_m))
