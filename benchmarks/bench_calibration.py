@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import write_results
-from coordinator.calibration_design import candidate_points, design_information, exchange_design
-from coordinator.calibration_ground import CalibrationRefusal, GroundProblem, calibrate_ground, pole_top_prior
-from coordinator.measurements import GroundPoint, Measurements
-from coordinator.robot import PolePrior, Robot, load_robot
+from coordinator.calibration.design import candidate_points, design_information, exchange_design
+from coordinator.calibration.ground import CalibrationRefusal, GroundProblem, calibrate_ground, pole_top_prior
+from coordinator.calibration.measurements import GroundPoint, Measurements
+from coordinator.model.robot import PolePrior, Robot, load_robot
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper-triangle.toml"
 LENGTH_NOISE_MM = (0.5, 1.0, 2.0, 5.0)

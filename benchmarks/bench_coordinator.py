@@ -15,13 +15,13 @@ import time
 from pathlib import Path
 
 from benchmarks.common import Row, format_table, write_results
-from coordinator.planner import plan_move
-from coordinator.robot import load_robot
-from coordinator.service import Coordinator
-from coordinator.site import load_site
+from coordinator.model.robot import load_robot
+from coordinator.model.site import load_site
+from coordinator.motion.planner import plan_move
+from coordinator.service.coordinator import Coordinator
 from coordinator.zenoh_session import free_tcp_endpoint, open_session
-from firmware_host import protocol as p
-from firmware_host.keys import generate_key_file
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import generate_key_file
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 REQUESTS = 300

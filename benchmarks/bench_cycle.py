@@ -31,8 +31,8 @@ import can
 from benchmarks.common import write_results
 from firmware_host.agent import TruckAgent
 from firmware_host.config import load_truck_config
-from firmware_host.scheduling import enter_realtime
-from firmware_host.setpoints import Setpoint
+from firmware_host.control.setpoints import Setpoint
+from firmware_host.runtime.scheduling import enter_realtime
 from hil.world import World
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -82,7 +82,7 @@ def _truck_file(folder: Path, cycle_hz: int, interface: str, channel: str, name:
         "cycle_hz = 250": f"cycle_hz = {cycle_hz}",
         'interface = "virtual"': f'interface = "{interface}"',
         'channel = "rdcr-t1"': f'channel = "{channel}"',
-        'eds = "../hil/rdcr_drive.eds"': f'eds = "{ROOT / "hil" / "rdcr_drive.eds"}"',
+        'eds = "../hil/drives/rdcr_drive.eds"': f'eds = "{ROOT / "hil" / "drives" / "rdcr_drive.eds"}"',
         'state_dir = "state"': f'state_dir = "{folder / "state"}"',
         'blackbox_dir = "blackbox"\n': "",
     }

@@ -25,8 +25,8 @@ import numpy as np
 from scipy.optimize import NonlinearConstraint, differential_evolution
 
 from benchmarks.common import Row, format_table, write_results
-from coordinator import deployment
-from coordinator.deployment import (
+from coordinator.deployment import coverage as deployment
+from coordinator.deployment.coverage import (
     DeploymentRequest,
     NoParkZone,
     Samples,
@@ -36,10 +36,10 @@ from coordinator.deployment import (
     polygon_centroid_m,
     polygon_perimeter_m,
 )
-from coordinator.deployment_search import plan_deployment
-from coordinator.robot import Robot, load_robot
-from coordinator.site import load_site
-from coordinator.statics import Wrench, cable_tensions
+from coordinator.deployment.search import plan_deployment
+from coordinator.model.robot import Robot, load_robot
+from coordinator.model.site import load_site
+from coordinator.model.statics import Wrench, cable_tensions
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 GOAL_RATIO = 5.0

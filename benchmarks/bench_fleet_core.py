@@ -21,11 +21,11 @@ import msgspec
 import numpy as np
 
 from benchmarks.common import Row, best_time_s, format_table, write_results
-from coordinator.planner import PlannerConfig, _sample_segments, plan_chunks, plan_move
-from coordinator.robot import load_robot
-from firmware_host.keys import Keyring
-from firmware_host.protocol import CommandVerifier, Outbox, truck_key, unpack
-from firmware_host.trajectory import HermiteTrajectory
+from coordinator.model.robot import load_robot
+from coordinator.motion.planner import PlannerConfig, _sample_segments, plan_chunks, plan_move
+from firmware_host.control.trajectory import HermiteTrajectory
+from firmware_host.wire.key_file import Keyring
+from firmware_host.wire.protocol import CommandVerifier, Outbox, truck_key, unpack
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper-triangle.toml"
 START_M = np.array([0.0, 0.0, 2.0])

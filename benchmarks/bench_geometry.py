@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import Row, format_table, interleaved_best_s, write_results
-from coordinator.kinematics import forward_kinematics, inverse_kinematics, trilaterate
-from coordinator.robot import GRAVITY_MPS2, Robot, load_robot
-from coordinator.statics import equilibrium_feasible, structure_matrix
+from coordinator.model.kinematics import forward_kinematics, inverse_kinematics, trilaterate
+from coordinator.model.robot import GRAVITY_MPS2, Robot, load_robot
+from coordinator.model.statics import equilibrium_feasible, structure_matrix
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

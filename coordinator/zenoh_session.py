@@ -1,8 +1,8 @@
-"""The coordinator's Zenoh sessions: ``firmware_host.zenoh_session``'s rules, its errors as InputError (exit 2).
+"""The coordinator's Zenoh sessions: ``firmware_host.wire.transport``'s rules, its errors as InputError (exit 2).
 
 The transport rules (explicit ``PROTO/ADDRESS:PORT`` endpoints with literal, non-wildcard addresses,
 multicast scouting off, a 1 s lease) are part of the wire contract (docs/protocol.md, Transport), so
-both sides use the one implementation in ``firmware_host.zenoh_session``; this module only maps its
+both sides use the one implementation in ``firmware_host.wire.transport``; this module only maps its
 ``ZenohConfigError`` to the coordinator's ``InputError``::
 
     coordinator = open_session(listen=["tcp/127.0.0.1:7447"])
@@ -17,9 +17,9 @@ from typing import ParamSpec, TypeVar
 import zenoh
 
 from coordinator.errors import InputError
-from firmware_host import zenoh_session as _transport
-from firmware_host.zenoh_session import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_LEASE_S
-from firmware_host.zenoh_session import free_tcp_endpoint as free_tcp_endpoint
+from firmware_host.wire import transport as _transport
+from firmware_host.wire.transport import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_LEASE_S
+from firmware_host.wire.transport import free_tcp_endpoint as free_tcp_endpoint
 
 _P = ParamSpec("_P")
 _T = TypeVar("_T")

@@ -23,19 +23,19 @@ from collections.abc import Callable
 
 import can
 
-from firmware_host.blackbox import BlackBox
-from firmware_host.canbus import BusUnavailable, open_bus
-from firmware_host.clock import Clock
+from firmware_host.can.blackbox import BlackBox
+from firmware_host.can.bus import BusUnavailable, open_bus
+from firmware_host.can.drive import CanNetwork, DriveError, DriveLink
 from firmware_host.config import TruckConfig, TruckConfigError, load_truck_config
-from firmware_host.control_loop import ControlLoop, ErrorFrameListener
-from firmware_host.drive import CanNetwork, DriveError, DriveLink
-from firmware_host.executor import Mode, MotionRefused, WinchExecutor, WinchStatus
-from firmware_host.keys import KeyFileError
-from firmware_host.scheduling import realtime_threads
-from firmware_host.sdnotify import ServiceNotifier
-from firmware_host.state import HomingStore
-from firmware_host.stop_signals import StopSignals
-from firmware_host.zenoh_session import ZenohConfigError
+from firmware_host.control.control_loop import ControlLoop, ErrorFrameListener
+from firmware_host.control.executor import Mode, MotionRefused, WinchExecutor, WinchStatus
+from firmware_host.control.homing_state import HomingStore
+from firmware_host.runtime.clock import Clock
+from firmware_host.runtime.scheduling import realtime_threads
+from firmware_host.runtime.sdnotify import ServiceNotifier
+from firmware_host.runtime.stop_signals import StopSignals
+from firmware_host.wire.key_file import KeyFileError
+from firmware_host.wire.transport import ZenohConfigError
 
 log = logging.getLogger(__name__)
 

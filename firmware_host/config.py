@@ -14,7 +14,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from firmware_host.cia402 import interpolation_period
+from firmware_host.can.cia402 import interpolation_period
 
 BUS_INTERFACES = ("virtual", "slcan", "socketcan")
 HOMING_METHODS = ("set_position", "switch")

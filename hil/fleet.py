@@ -6,7 +6,7 @@ one HIL truck file per truck whose homing length is the pair's length at the sta
 - the world process (``hil.site_world``: every emulated drive and the plant, one slcan pseudo-terminal
   per truck bus),
 - the coordinator (``rdcr-coordinator``) listening on a free loopback port,
-- the link proxies (``python -m hil.link_proxy``, a process of their own), one per truck;
+- the link proxies (``python -m hil.links.link_proxy``, a process of their own), one per truck;
 - one ``rdcr-agent`` per truck on its pseudo-terminal, joining the coordinator through its own link
   (``proxies[truck]``: a test can cut or freeze one truck's radio link while every process stays alive),
   each with its own clock offset and drift.
@@ -44,12 +44,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import tomli_w
 
-from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import Robot, load_robot
-from firmware_host import protocol as p
-from firmware_host.keys import generate_key_file
-from firmware_host.zenoh_session import free_tcp_endpoint
-from hil.link_proxy import RemoteLink
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.robot import Robot, load_robot
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import generate_key_file
+from firmware_host.wire.transport import free_tcp_endpoint
+from hil.links.link_proxy import RemoteLink
 from hil.orphan_guard import guarded_popen
 
 if TYPE_CHECKING:
@@ -183,7 +183,7 @@ class HilFleet:
         buses = json.loads(_read_line(world, timeout_s))["buses"]
         self.endpoint = free_tcp_endpoint()
         coordinator = self._spawn("coordinator", [
-            sys.executable, "-m", "coordinator.service", "--site", str(self.site_path.resolve()),
+            sys.executable, "-m", "coordinator.service.coordinator", "--site", str(self.site_path.resolve()),
             "--robot", str(self.robot_path.resolve()), "--keys", str(self.key_path),
             "--listen", self.endpoint, "--audit-log", str(self.workdir / "audit.jsonl"),
             "--state-dir", str(self.workdir / "coordinator-state"),
@@ -195,7 +195,7 @@ class HilFleet:
         ])
         self._wait_for_log(coordinator, "ready on", timeout_s)
         coordinator_port = int(self.endpoint.rsplit(":", 1)[1])
-        links = self._spawn("links", [sys.executable, "-m", "hil.link_proxy", "--target", str(coordinator_port),
+        links = self._spawn("links", [sys.executable, "-m", "hil.links.link_proxy", "--target", str(coordinator_port),
                                       *[arg for truck in trucks for arg in ("--link", truck)]],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
         endpoints = json.loads(_read_line(links, timeout_s))["endpoints"]

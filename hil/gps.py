@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coordinator.geodesy import LocalFrame
+from coordinator.model.geodesy import LocalFrame
 
 
 @dataclass(frozen=True)

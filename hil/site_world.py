@@ -3,10 +3,11 @@
 ``SiteWorld(robot, truck_configs)`` powers on each truck's drives (``hil.world.World``) with the shaft at
 the length that holds the platform at ``start_position_m``, then runs the plant at ``plant_hz``: it reads
 every drive's shaft position, converts it to the pair's free cable length (the drum's physical truth,
-``firmware_host.winch.CableModel``), settles the platform (``hil.plant.CablePlant``) and feeds each pair's
-tension back to its drive as load torque. The platform's true position is logged for path-deviation
-measurement. A truck file whose winch has ``role = "tether"`` (the end-effector's tether) gets the daughter
-robot's load model (``hil.tether.TetherLoad``): its tension loads the tether drive and the platform.
+``firmware_host.control.winch.CableModel``), settles the platform (``hil.physics.plant.CablePlant``) and feeds
+each pair's tension back to its drive as load torque. The platform's true position is logged for
+path-deviation measurement. A truck file whose winch has ``role = "tether"`` (the end-effector's tether)
+gets the daughter robot's load model (``hil.physics.tether.TetherLoad``):
+its tension loads the tether drive and the platform.
 
 As a process (``python -m hil.site_world --robot R.toml --config T1.toml ...``) every truck's bus is its
 own slcan pseudo-terminal; it prints ``{"buses": {...}}`` and answers JSON lines on stdin like
@@ -25,13 +26,13 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from coordinator.robot import Robot, load_robot
+from coordinator.model.robot import Robot, load_robot
 from firmware_host.config import TruckConfig, load_truck_config
-from firmware_host.winch import CableModel
+from firmware_host.control.winch import CableModel
 from hil import world as single_world
 from hil.json_lines import serve_requests
-from hil.plant import CablePlant, PlantState
-from hil.tether import DEFAULT_DAUGHTER_MASS_KG, TetherLoad
+from hil.physics.plant import CablePlant, PlantState
+from hil.physics.tether import DEFAULT_DAUGHTER_MASS_KG, TetherLoad
 
 DEFAULT_PLANT_HZ = 250.0
 

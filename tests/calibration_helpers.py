@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from coordinator.measurements import GroundPoint, Measurements
-from coordinator.robot import Robot
+from coordinator.calibration.measurements import GroundPoint, Measurements
+from coordinator.model.robot import Robot
 
 # Pole tops off the plan (what calibration must find), per pair of the paper's example.
 TRUE_OFFSETS_M = np.array([[0.08, -0.05, 0.012], [-0.06, 0.04, -0.008], [0.03, 0.07, 0.005], [0.02, -0.03, 0.01]])

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator.robot import Robot, load_robot
+from coordinator.model.robot import Robot, load_robot
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -23,14 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import Robot
-from coordinator.statics import cable_tensions
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.robot import Robot
+from coordinator.model.statics import cable_tensions
 from coordinator.zenoh_session import open_session
-from firmware_host import protocol as p
-from firmware_host.clock import Clock
-from firmware_host.keys import Keyring
-from firmware_host.playback import PlaybackError, TrajectoryPlayback
+from firmware_host.control.playback import PlaybackError, TrajectoryPlayback
+from firmware_host.runtime.clock import Clock
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import Keyring
 
 ROOT = Path(__file__).resolve().parent.parent
 SITE_FILE = ROOT / "examples" / "site-paper.toml"
@@ -52,7 +52,7 @@ def wait_for(condition: Callable[[], object], timeout_s: float, what: str, perio
 
 
 class ServiceProcess:
-    """``python -m coordinator.service`` in a subprocess; ``stop()`` sends SIGTERM and returns the exit code."""
+    """``python -m coordinator.service.coordinator`` in a subprocess; ``stop()``: SIGTERM, then the exit code."""
 
     def __init__(self, endpoint: str, keys: Path, state_dir: Path, *, robot: Path = ROBOT_FILE,
                  site: Path = SITE_FILE, audit_log: Path | None = None, max_clock_uncertainty_ms: float = 10.0,
@@ -60,7 +60,7 @@ class ServiceProcess:
         self.endpoint = endpoint
         self.keys = keys  # the site key file (it also signs operator requests)
         self.audit_log = audit_log or state_dir / "audit.jsonl"
-        command = [sys.executable, "-m", "coordinator.service", "--site", str(site), "--robot", str(robot),
+        command = [sys.executable, "-m", "coordinator.service.coordinator", "--site", str(site), "--robot", str(robot),
                    "--keys", str(keys), "--listen", endpoint, "--state-dir", str(state_dir),
                    "--audit-log", str(self.audit_log), "--log-level", "warning",
                    # A loaded 2-core machine: the clock-sync bound is ~1 ms, with spikes of several ms under load.

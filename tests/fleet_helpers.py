@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 
 from coordinator.cli.fleet import CoordinatorClient
-from coordinator.robot import Robot, load_robot
+from coordinator.model.robot import Robot, load_robot
 from coordinator.zenoh_session import open_session
-from firmware_host import protocol as p
-from firmware_host.keys import Keyring, load_keyring
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import Keyring, load_keyring
 from hil.fleet import (
     STALL_FAULTS,
     HilFleet,
@@ -35,7 +35,7 @@ from hil.fleet import (
     wait_ready,
     wait_status,
 )
-from hil.measure import Deviation, PlantLog, deviation_stats
+from hil.physics.measure import Deviation, PlantLog, deviation_stats
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
@@ -56,7 +56,7 @@ ON_PATH_M = 0.05
 LOST_TRUCK_PATH_M = 0.3
 REST_SPEED_MPS = 0.002
 # The coordinator's clock bound to start a move in these tests: the field's 1 ms (the interval bound of
-# coordinator.clocksync stays near 0.3 ms even on a loaded 2-core machine).
+# coordinator.service.clocks stays near 0.3 ms even on a loaded 2-core machine).
 CLOCK_BOUND_MS = 1.0
 
 

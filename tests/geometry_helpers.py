@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.robot import Robot, load_robot, parse_robot, robot_to_dict
-from coordinator.statics import equilibrium_feasible
+from coordinator.model.robot import Robot, load_robot, parse_robot, robot_to_dict
+from coordinator.model.statics import equilibrium_feasible
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

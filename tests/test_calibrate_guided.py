@@ -27,13 +27,13 @@ import pytest
 import tomli_w
 from fleet_helpers import EXAMPLES, ROBOT_FILE, SITE_FILE, TRUCK_FILES, FleetRun
 
-from coordinator.calibration_guided import LengthReadingRefused, calibrated_robot_path, pair_lengths, read_pair_lengths
+from coordinator.calibration.guided import LengthReadingRefused, calibrated_robot_path, pair_lengths, read_pair_lengths
+from coordinator.calibration.measurements import load_measurements
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run as run_rdcr
-from coordinator.measurements import load_measurements
-from coordinator.robot import load_robot, save_robot
-from firmware_host import protocol as p
-from firmware_host.keys import load_keyring
+from coordinator.model.robot import load_robot, save_robot
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet, all_homed, all_present, home_all, start_move, wait_move_end, wait_status
 
 HEIGHT_M = 2.0

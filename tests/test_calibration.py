@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from calibration_helpers import PAPER_POINTS_M, synthetic, true_virtual
 
-from coordinator.calibration import calibrate_from_ground, suggest_ground_points
-from coordinator.calibration_design import candidate_points
-from coordinator.calibration_ground import CalibrationRefusal, GroundProblem, calibrate_ground, pole_top_prior
+from coordinator.calibration.design import candidate_points
+from coordinator.calibration.ground import CalibrationRefusal, GroundProblem, calibrate_ground, pole_top_prior
+from coordinator.calibration.workflow import calibrate_from_ground, suggest_ground_points
 from coordinator.errors import InputError
-from coordinator.robot import PolePrior, Robot, load_robot, parse_robot, robot_to_dict
-from coordinator.statics import equilibrium_feasible
+from coordinator.model.robot import PolePrior, Robot, load_robot, parse_robot, robot_to_dict
+from coordinator.model.statics import equilibrium_feasible
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator.alignment import (
+from coordinator.calibration.alignment import (
     align_crossbars,
     bearing_deg,
     misalignment_sensitivity,
@@ -13,9 +13,9 @@ from coordinator.alignment import (
     required_rotation_deg,
     side_bearing_deg,
 )
-from coordinator.calibration_gps import crossbar_pulleys_m
+from coordinator.calibration.gps import crossbar_pulleys_m
 from coordinator.errors import InputError
-from coordinator.robot import Robot
+from coordinator.model.robot import Robot
 
 CENTRE = np.array([0.0, 0.0, 3.0])
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from calibration_helpers import PAPER_POINTS_M, synthetic
 
+from coordinator.calibration.measurements import load_measurements, save_measurements
 from coordinator.cli.main import run
-from coordinator.measurements import load_measurements, save_measurements
-from coordinator.robot import load_robot
+from coordinator.model.robot import load_robot
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 ROBOT = EXAMPLES / "paper-triangle-poles.toml"

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from coordinator.cli.main import run
-from coordinator.robot import load_robot
-from coordinator.site import load_site
+from coordinator.model.robot import load_robot
+from coordinator.model.site import load_site
 from hil.gps import GpsConfig, GpsEmulator
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.errors import InputError
-from coordinator.measurements import (
+from coordinator.calibration.measurements import (
     GroundPoint,
     load_measurements,
     parse_measurements,
     save_measurements,
 )
+from coordinator.errors import InputError
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -14,9 +14,9 @@ from coordinator_helpers import SITE_FILE, SITE_NAME, ServiceProcess
 
 from coordinator.cli.fleet import lawnmower
 from coordinator.cli.main import run
-from coordinator.site import polygon_contains
+from coordinator.model.site import polygon_contains
 from coordinator.zenoh_session import free_tcp_endpoint
-from firmware_host.keys import generate_key_file
+from firmware_host.wire.key_file import generate_key_file
 
 RDCR = str(Path(sys.executable).parent / "rdcr")
 

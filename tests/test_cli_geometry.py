@@ -13,8 +13,8 @@ import pytest
 from geometry_helpers import EXAMPLES
 
 from coordinator.cli.main import run
-from coordinator.kinematics import cable_rates, inverse_kinematics
-from coordinator.robot import Robot
+from coordinator.model.kinematics import cable_rates, inverse_kinematics
+from coordinator.model.robot import Robot
 
 PAPER = str(EXAMPLES / "paper-triangle.toml")
 SQUARE = str(EXAMPLES / "square-4pair.toml")

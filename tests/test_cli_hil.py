@@ -15,9 +15,9 @@ import pytest
 from fleet_helpers import CLOCK_BOUND_MS, ROBOT_FILE, SITE_FILE, START_M, TRUCK_FILES
 
 from coordinator.cli.fleet import CoordinatorClient
-from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import load_robot
-from firmware_host.keys import load_keyring
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.robot import load_robot
+from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet, all_present, status, wait_ready, wait_status
 
 RDCR = str(Path(sys.executable).parent / "rdcr")

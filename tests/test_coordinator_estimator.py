@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from coordinator.errors import RdcrError
-from coordinator.estimator import EstimatorConfig, PairReading, fuse
-from coordinator.kinematics import ForwardKinematicsError, cable_rates, inverse_kinematics
-from coordinator.robot import Robot
-from coordinator.statics import cable_tensions
+from coordinator.model.kinematics import ForwardKinematicsError, cable_rates, inverse_kinematics
+from coordinator.model.robot import Robot
+from coordinator.model.statics import cable_tensions
+from coordinator.service.estimator import EstimatorConfig, PairReading, fuse
 
 
 def readings_at(robot: Robot, position_m: np.ndarray, velocity_mps: np.ndarray) -> dict[str, PairReading]:

@@ -16,15 +16,15 @@ import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer, wait_for
 
-from coordinator.audit import read_audit_log
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
-from coordinator.motion import MotionConfig
-from coordinator.robot import load_robot
+from coordinator.model.robot import load_robot
+from coordinator.motion.path_runner import MotionConfig
+from coordinator.service.audit import read_audit_log
 from coordinator.zenoh_session import free_tcp_endpoint
-from firmware_host import protocol as p
-from firmware_host.keys import generate_key_file
-from firmware_host.timescale import ramp_extent_s
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import generate_key_file
+from firmware_host.wire.timescale import ramp_extent_s
 
 START_M = (0.0, 0.0, 3.0)
 OFFSETS_S = {"t1": 1000.0, "t2": -50.0, "t3": 0.0}

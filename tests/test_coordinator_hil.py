@@ -13,10 +13,10 @@ from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, wait_for
 
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
-from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import load_robot
-from firmware_host import protocol as p
-from firmware_host.keys import load_keyring
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.robot import load_robot
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet
 
 EXAMPLES = ROBOT_FILE.parent

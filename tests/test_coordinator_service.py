@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, ServiceProcess
 
-from coordinator.audit import read_audit_log
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.errors import InputError
-from coordinator.robot import load_robot, save_robot
-from coordinator.service import main
+from coordinator.model.robot import load_robot, save_robot
+from coordinator.service.audit import read_audit_log
+from coordinator.service.coordinator import main
 from coordinator.zenoh_session import free_tcp_endpoint
-from firmware_host import protocol as p
-from firmware_host.keys import generate_key_file, load_keyring
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import generate_key_file, load_keyring
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 placement can cover, no-park zones, placement tolerances and bad input.
 
 Coverage claims are checked independently of the planner's margin function: random points of the search
-area go through coordinator.statics (tensions within the robot file's window) and coordinator.kinematics
+area go through coordinator.model.statics (tensions within the robot file's window) and coordinator.model.kinematics
 (cable lengths within limits) on the validated robot the planner wrote.
 """
 
@@ -14,20 +14,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.deployment import (
+from coordinator.deployment.coverage import (
     DeploymentRequest,
     NoParkZone,
     facing_angles_rad,
     placement_tensions_n,
     signed_distance_m,
 )
-from coordinator.deployment_report import sensitivity
-from coordinator.deployment_search import plan_deployment, rule_of_thumb_trucks_m
+from coordinator.deployment.report import sensitivity
+from coordinator.deployment.search import plan_deployment, rule_of_thumb_trucks_m
 from coordinator.errors import InputError, Refusal
-from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import Robot
-from coordinator.site import load_site, polygon_contains
-from coordinator.statics import Wrench, cable_tensions, equilibrium_feasible
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.robot import Robot
+from coordinator.model.site import load_site, polygon_contains
+from coordinator.model.statics import Wrench, cable_tensions, equilibrium_feasible
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 FAST = {"optimiser_samples": 60, "check_samples": 250}

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from coordinator.cli.main import run
-from coordinator.deployment_inputs import load_no_park_zones
-from coordinator.deployment_report import plan_text
+from coordinator.deployment.inputs import load_no_park_zones
+from coordinator.deployment.report import plan_text
 from coordinator.errors import InputError
-from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import load_robot
-from coordinator.site import load_site, polygon_contains
-from coordinator.statics import cable_tensions
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.robot import load_robot
+from coordinator.model.site import load_site, polygon_contains
+from coordinator.model.statics import cable_tensions
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 PAPER_SITE = EXAMPLES / "site-paper.toml"

@@ -26,15 +26,15 @@ from fleet_helpers import (
     wait_log,
 )
 
-from coordinator.clocksync import request_clock_sample
-from firmware_host import protocol as p
-from firmware_host.keys import Keyring
+from coordinator.service.clocks import request_clock_sample
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import Keyring
 from hil.fleet import all_homed, wait_status
 
 # t1 is the reference; t2 and t3 run +-50 ms off with opposite drifts.
 CLOCK_OFFSETS_S = {"t1": 0.0, "t2": 0.050, "t3": -0.050}
 CLOCK_DRIFTS_PPM = {"t1": 0.0, "t2": 80.0, "t3": -60.0}
-CLOCK_FIT_S = 3.0  # coordinator.clocksync fits drift once exchanges span 2 s
+CLOCK_FIT_S = 3.0  # coordinator.service.clocks fits drift once exchanges span 2 s
 
 
 def winch_of(data: dict, truck: str) -> dict:

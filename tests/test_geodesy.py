@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from coordinator.geodesy import WGS84_A_M, WGS84_B_M, LocalFrame, ecef_to_geodetic, geodetic_to_ecef
+from coordinator.model.geodesy import WGS84_A_M, WGS84_B_M, LocalFrame, ecef_to_geodetic, geodetic_to_ecef
 
 
 def test_known_ecef_points() -> None:

@@ -12,12 +12,12 @@ import pytest
 from truck_helpers import hil_truck, make_config
 
 from coordinator.cli.main import run
-from coordinator.robot import load_robot
-from coordinator.site import load_site
-from firmware_host import protocol as p
+from coordinator.model.robot import load_robot
+from coordinator.model.site import load_site
 from firmware_host.fleet_link import TruckFleetLink
-from firmware_host.keys import generate_key_file
-from firmware_host.zenoh_session import free_tcp_endpoint, open_session
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import generate_key_file
+from firmware_host.wire.transport import free_tcp_endpoint, open_session
 from hil.gps import GpsConfig, GpsEmulator
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -15,12 +15,12 @@ import pytest
 from canopen.profiles.p402 import BaseNode402
 from truck_helpers import wait_for
 
-from firmware_host import cia402 as od
-from firmware_host.canbus import BusUnavailable, open_bus
-from hil.drive import EDS_PATH, DriveHost, EmulatedDrive, MotorParams
-from hil.faults import inject
-from hil.slcan_pty import SlcanPtyBus
-from hil.transport import make_link
+from firmware_host.can import cia402 as od
+from firmware_host.can.bus import BusUnavailable, open_bus
+from hil.drives.drive import EDS_PATH, DriveHost, EmulatedDrive, MotorParams
+from hil.drives.faults import inject
+from hil.links.slcan_pty import SlcanPtyBus
+from hil.links.transport import make_link
 
 NODE = 5
 _names = itertools.count()

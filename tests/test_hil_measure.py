@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.measure import PlantRecords
+from hil.physics.measure import PlantRecords
 
 
 def _records(lengths_m: np.ndarray, step_s: float = 0.004) -> PlantRecords:

@@ -27,12 +27,12 @@ from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.jog import REQUEST_S, decode_keys
 from coordinator.errors import InputError
-from coordinator.keyjog import KeyRepeatLease, LeaseTiming
-from coordinator.kinematics import cable_rates
-from coordinator.robot import load_robot
+from coordinator.model.kinematics import cable_rates
+from coordinator.model.robot import load_robot
+from coordinator.motion.jog_lease import KeyRepeatLease, LeaseTiming
 from coordinator.zenoh_session import free_tcp_endpoint
-from firmware_host import protocol as p
-from firmware_host.keys import generate_key_file, load_keyring
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import generate_key_file, load_keyring
 
 RDCR = [sys.executable, "-c", "from coordinator.cli.main import main; main()"]
 RATE_MPS = 0.2

@@ -10,7 +10,7 @@ from geometry_helpers import sew_points
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from coordinator.kinematics import (
+from coordinator.model.kinematics import (
     ForwardKinematicsError,
     cable_rates,
     forward_kinematics,
@@ -18,8 +18,8 @@ from coordinator.kinematics import (
     jacobian,
     trilaterate,
 )
-from coordinator.robot import Robot
-from coordinator.statics import equilibrium_feasible
+from coordinator.model.robot import Robot
+from coordinator.model.statics import equilibrium_feasible
 
 _FRACTION = st.floats(0.15, 0.85)  # of the pulleys' bounding box: mostly inside the workspace
 _HEIGHT = st.floats(-5.0, 8.5, allow_nan=False)

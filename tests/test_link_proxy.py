@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from hil.link_proxy import LinkProxy
+from hil.links.link_proxy import LinkProxy
 
 
 @pytest.fixture

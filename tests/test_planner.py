@@ -9,12 +9,21 @@ import numpy as np
 import pytest
 
 from coordinator.errors import InputError, Refusal
-from coordinator.kinematics import forward_kinematics
-from coordinator.planner import CablePlan, MotionLimits, PathRefusal, PlannerConfig, plan_chunks, plan_move, plan_path
-from firmware_host import protocol
-from firmware_host.playback import TrajectoryPlayback
-from firmware_host.setpoints import Setpoint
-from firmware_host.timescale import (
+from coordinator.model.kinematics import forward_kinematics
+from coordinator.motion.planner import (
+    CablePlan,
+    MotionLimits,
+    PathRefusal,
+    PlannerConfig,
+    plan_chunks,
+    plan_move,
+    plan_path,
+)
+from firmware_host.control.playback import TrajectoryPlayback
+from firmware_host.control.setpoints import Setpoint
+from firmware_host.control.trajectory import HermiteTrajectory, TrajectoryError
+from firmware_host.wire import protocol
+from firmware_host.wire.timescale import (
     MAX_CATCH_UP_S,
     latest_authority_s,
     path_time,
@@ -22,7 +31,6 @@ from firmware_host.timescale import (
     ramp_duration_s,
     ramp_extent_s,
 )
-from firmware_host.trajectory import HermiteTrajectory, TrajectoryError
 
 START = np.array([0.0, 0.0, 2.0])
 LIMITS = MotionLimits(speed_mps=0.5, accel_mps2=0.4, jerk_mps3=1.5)
@@ -235,7 +243,7 @@ def test_chunks_cover_the_plan_in_the_truck_clock(paper_robot):
 
 
 def test_chunks_round_trip_through_the_verifier(paper_robot):
-    from firmware_host.keys import Keyring
+    from firmware_host.wire.key_file import Keyring
 
     plan = plan_move(paper_robot, START, [1.0, 0.0, 2.5], CONFIG)
     ring = Keyring({"k": b"\x01" * 32}, "k")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator.kinematics import inverse_kinematics
-from coordinator.statics import cable_tensions
-from hil.plant import CablePlant
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.statics import cable_tensions
+from hil.physics.plant import CablePlant
 
 
 @pytest.mark.parametrize("position", [(0.0, 0.0, 0.0), (3.0, -2.0, 4.0), (-6.0, 1.0, 7.5)])

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_host.playback import PlaybackError, TrajectoryPlayback
-from firmware_host.timescale import MAX_CATCH_UP_S, catch_up_ramp_s, path_time
+from firmware_host.control.playback import PlaybackError, TrajectoryPlayback
+from firmware_host.wire.timescale import MAX_CATCH_UP_S, catch_up_ramp_s, path_time
 
 STEP_S = 0.01
 DURATION_S = 4.0

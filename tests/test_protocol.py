@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_host import protocol as p
-from firmware_host.keys import KeyFileError, Keyring, generate_key_file, load_keyring
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import KeyFileError, Keyring, generate_key_file, load_keyring
 
 SITE = "site-a"
 HASH = "0123456789abcdef" * 4
@@ -368,7 +368,7 @@ def test_key_file_readable_by_others_warns(tmp_path, caplog):
     path = tmp_path / "site.keys"
     generate_key_file(path, "k1")
     path.chmod(0o644)
-    with caplog.at_level(logging.WARNING, logger="firmware_host.keys"):
+    with caplog.at_level(logging.WARNING, logger="firmware_host.wire.key_file"):
         load_keyring(path)
     assert "chmod 600" in caplog.text
 

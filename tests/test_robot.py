@@ -11,7 +11,7 @@ import tomli_w
 from geometry_helpers import EXAMPLES, example_data
 
 from coordinator.errors import InputError
-from coordinator.robot import Robot, load_robot, parse_robot, robot_to_dict, save_robot
+from coordinator.model.robot import Robot, load_robot, parse_robot, robot_to_dict, save_robot
 
 
 def _error(data: dict, source: str = "site.toml") -> str:

@@ -15,7 +15,7 @@ import pytest
 import tomli_w
 from truck_helpers import hil_truck, make_config, truck_dict
 
-from firmware_host.sdnotify import ServiceNotifier
+from firmware_host.runtime.sdnotify import ServiceNotifier
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -7,8 +7,8 @@ import pytest
 from geometry_helpers import edited, sew_points
 from scipy.optimize import linprog
 
-from coordinator.robot import GRAVITY_MPS2, Robot
-from coordinator.statics import (
+from coordinator.model.robot import GRAVITY_MPS2, Robot
+from coordinator.model.statics import (
     Wrench,
     cable_tensions,
     equilibrium_feasible,

@@ -16,13 +16,13 @@ from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, wait_for
 
 from coordinator.cli.fleet import format_status
 from coordinator.errors import InputError
-from coordinator.robot import GRAVITY_MPS2, load_robot
-from coordinator.service import Coordinator
-from coordinator.site import load_site
+from coordinator.model.robot import GRAVITY_MPS2, load_robot
+from coordinator.model.site import load_site
+from coordinator.service.coordinator import Coordinator
 from coordinator.zenoh_session import free_tcp_endpoint, open_session
-from firmware_host import protocol as p
-from firmware_host.clock import Clock
-from firmware_host.keys import Keyring, generate_key_file
+from firmware_host.runtime.clock import Clock
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import Keyring, generate_key_file
 
 AGENT = "ee"
 ROBOT_MASS_KG = 50.0

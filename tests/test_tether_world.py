@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from truck_helpers import wait_for
 
-from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import GRAVITY_MPS2
-from coordinator.statics import cable_tensions
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.robot import GRAVITY_MPS2
+from coordinator.model.statics import cable_tensions
 from firmware_host.config import load_truck_config
+from hil.physics.tether import DEFAULT_SLACK_TENSION_N
 from hil.site_world import SiteWorld
-from hil.tether import DEFAULT_SLACK_TENSION_N
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 START = np.array([0.0, 0.0, 1.0])

@@ -15,9 +15,9 @@ import can
 import pytest
 from truck_helpers import ROOT, CosineMove, WorldProcess, hil_truck, make_config, wait_for, write_truck_file
 
-from firmware_host import cia402 as od
 from firmware_host.agent import EXIT_BUS_LOST, TruckAgent
-from firmware_host.executor import MotionRefused
+from firmware_host.can import cia402 as od
+from firmware_host.control.executor import MotionRefused
 from hil.world import World
 
 

@@ -11,11 +11,11 @@ from typing import Any
 import pytest
 from truck_helpers import CosineMove, hil_truck, make_config, wait_for
 
-from firmware_host import cia402 as od
-from firmware_host.drive import DriveError
-from firmware_host.executor import MotionRefused, WinchExecutor
-from firmware_host.setpoints import Setpoint
-from hil.drive import EmulatedDrive
+from firmware_host.can import cia402 as od
+from firmware_host.can.drive import DriveError
+from firmware_host.control.executor import MotionRefused, WinchExecutor
+from firmware_host.control.setpoints import Setpoint
+from hil.drives.drive import EmulatedDrive
 from hil.world import World
 
 

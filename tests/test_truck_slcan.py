@@ -14,9 +14,9 @@ import pytest
 from truck_helpers import ROOT, WorldProcess, wait_for, write_truck_file
 
 from firmware_host.agent import TruckAgent
-from firmware_host.canbus import BulkSlcanBus, open_bus
+from firmware_host.can.bus import BulkSlcanBus, open_bus
 from firmware_host.config import BusConfig, load_truck_config
-from hil.slcan_pty import SlcanPtyBus
+from hil.links.slcan_pty import SlcanPtyBus
 
 
 @pytest.fixture

@@ -14,10 +14,10 @@ from geometry_helpers import EXAMPLES, edited, example_data, raised_pole, sew_po
 from matplotlib.figure import Figure
 
 from coordinator.errors import InputError
-from coordinator.kinematics import inverse_kinematics
-from coordinator.robot import Robot, load_robot, parse_robot
-from coordinator.statics import Wrench, cable_tensions, equilibrium_feasible
-from coordinator.workspace import (
+from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.robot import Robot, load_robot, parse_robot
+from coordinator.model.statics import Wrench, cable_tensions, equilibrium_feasible
+from coordinator.model.workspace import (
     MAX_GRID_SAMPLES,
     Polygon,
     boundary_polygons,

@@ -20,7 +20,7 @@ from typing import Any
 
 from firmware_host.agent import TruckAgent
 from firmware_host.config import TruckConfig, parse_truck_config
-from firmware_host.setpoints import Setpoint
+from firmware_host.control.setpoints import Setpoint
 from hil.world import World
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -158,7 +158,7 @@ def write_truck_file(tmp_path: Path, interface: str, channel: str, name: str = "
     text = _example_text()
     text = text.replace('interface = "virtual"', f'interface = "{interface}"')
     text = text.replace('channel = "rdcr-t1"', f'channel = "{channel}"')
-    text = text.replace('eds = "../hil/rdcr_drive.eds"', f'eds = "{EDS}"')
+    text = text.replace('eds = "../hil/drives/rdcr_drive.eds"', f'eds = "{EDS}"')
     text = text.replace('state_dir = "state"', f'state_dir = "{tmp_path / "state"}"')
     text = text.replace('blackbox_dir = "blackbox"', f'blackbox_dir = "{tmp_path / "blackbox"}"')
     path = tmp_path / name

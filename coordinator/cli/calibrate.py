@@ -23,8 +23,16 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.alignment import align_crossbars, misalignment_sensitivity, pair_index, platform_rotation
-from coordinator.calibration import (
+from coordinator.calibration.alignment import align_crossbars, misalignment_sensitivity, pair_index, platform_rotation
+from coordinator.calibration.design import DEFAULT_CANDIDATE_SPACING_M, candidate_points
+from coordinator.calibration.gps import (
+    DEFAULT_MAX_MISALIGNMENT_DEG,
+    calibrate_pair_from_gps,
+    gps_report,
+    gps_report_text,
+)
+from coordinator.calibration.measurements import load_measurements
+from coordinator.calibration.workflow import (
     calibrate_from_ground,
     ground_report,
     ground_report_text,
@@ -32,18 +40,10 @@ from coordinator.calibration import (
     suggestion_report,
     suggestion_text,
 )
-from coordinator.calibration_design import DEFAULT_CANDIDATE_SPACING_M, candidate_points
-from coordinator.calibration_gps import (
-    DEFAULT_MAX_MISALIGNMENT_DEG,
-    calibrate_pair_from_gps,
-    gps_report,
-    gps_report_text,
-)
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, Refusal
-from coordinator.measurements import load_measurements
-from coordinator.robot import load_robot, save_robot
-from coordinator.site import load_site
+from coordinator.model.robot import load_robot, save_robot
+from coordinator.model.site import load_site
 
 DEFAULT_FIXES = 20
 DEFAULT_GNSS_TIMEOUT_S = 30.0
@@ -122,7 +122,7 @@ def _receiver_fix(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
 def _fleet_fixes(args: argparse.Namespace, robot: Any, site: Any) -> tuple[dict[str, Any], dict[str, Any], str]:
     """``--fleet``: the latest fix each truck agent publishes; pairs of trucks that sent none are left out."""
     from coordinator.zenoh_session import open_session
-    from firmware_host import protocol as p
+    from firmware_host.wire import protocol as p
 
     trucks = [pair.truck for pair in robot.pairs]
     shared = sorted({truck for truck in trucks if trucks.count(truck) > 1})

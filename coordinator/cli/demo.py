@@ -27,11 +27,11 @@ import numpy as np
 from coordinator.cli.fleet import CoordinatorClient, format_status, lawnmower
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, Refusal
-from coordinator.robot import load_robot
-from coordinator.site import load_site
-from firmware_host import protocol as p
-from firmware_host.keys import load_keyring
-from hil.measure import PlantLog, deviation_stats, distance_to_polyline
+from coordinator.model.robot import load_robot
+from coordinator.model.site import load_site
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import load_keyring
+from hil.physics.measure import PlantLog, deviation_stats, distance_to_polyline
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples"

@@ -10,13 +10,13 @@ import argparse
 from pathlib import Path
 
 from coordinator.cli.main import CommandResult, finite_float
-from coordinator.deployment import CHECK_SAMPLES, OPTIMISER_SAMPLES
-from coordinator.deployment_inputs import load_no_park_zones, request_for_site
-from coordinator.deployment_report import plan_payload, plan_text, sensitivity
-from coordinator.deployment_search import plan_deployment
+from coordinator.deployment.coverage import CHECK_SAMPLES, OPTIMISER_SAMPLES
+from coordinator.deployment.inputs import load_no_park_zones, request_for_site
+from coordinator.deployment.report import plan_payload, plan_text, sensitivity
+from coordinator.deployment.search import plan_deployment
 from coordinator.errors import InputError, Refusal
-from coordinator.robot import load_robot, save_robot
-from coordinator.site import load_site
+from coordinator.model.robot import load_robot, save_robot
+from coordinator.model.site import load_site
 
 
 def _positive_int(text: str) -> int:
@@ -105,7 +105,7 @@ def _plan(args: argparse.Namespace) -> CommandResult:
     files = [str(save_robot(plan.placement.robot, output, overwrite=args.force, header=header))]
     payload["robot_file"] = files[0]
     if args.png:
-        from coordinator.deployment_plot import plot_deployment  # matplotlib only when a figure is asked for
+        from coordinator.deployment.plot import plot_deployment  # matplotlib only when a figure is asked for
 
         files.append(str(plot_deployment(plan, args.png)))
         payload["png"] = files[-1]

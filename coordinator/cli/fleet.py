@@ -39,8 +39,8 @@ import numpy as np
 from coordinator.cli.jog import add_hold_flags, hold_jog
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError
-from firmware_host import protocol as p
-from firmware_host.keys import KeyFileError, Keyring, load_keyring
+from firmware_host.wire import protocol as p
+from firmware_host.wire.key_file import KeyFileError, Keyring, load_keyring
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 DEFAULT_KEYS = Path("/etc/rdcr/site-keys.toml")
@@ -171,7 +171,7 @@ def site_name_from_args(args: argparse.Namespace) -> str:
     if not source:
         raise InputError("which site? give --site SITE.toml or --site-name NAME (or set RDCR_SITE)")
     if source.endswith(".toml") or Path(source).is_file():
-        from coordinator.site import load_site
+        from coordinator.model.site import load_site
 
         return load_site(source).name
     return source
@@ -340,7 +340,7 @@ def lawnmower(polygon_m: np.ndarray, height_m: float, spacing_m: float,
     Each pass is clipped to the polygon (and to ``inside(points (N, 3)) -> bool (N,)`` if given, sampled
     every spacing / 10); passes alternate direction. Empty when nothing of the area is reachable.
     """
-    from coordinator.site import polygon_contains
+    from coordinator.model.site import polygon_contains
 
     if not spacing_m > 0:
         raise InputError(f"--spacing must be > 0, got {spacing_m}")
@@ -370,7 +370,7 @@ def _scan(args: argparse.Namespace) -> CommandResult:
     if args.area == ["site"]:
         if not args.site:
             raise InputError("scan site: needs --site SITE.toml (the search area comes from the site file)")
-        from coordinator.site import load_site
+        from coordinator.model.site import load_site
 
         polygon = load_site(args.site).search_area_m
     else:
@@ -382,8 +382,8 @@ def _scan(args: argparse.Namespace) -> CommandResult:
             raise InputError("scan: the area needs at least 3 vertices X,Y (or 'site')")
     inside = None
     if args.robot:
-        from coordinator.robot import load_robot
-        from coordinator.statics import wrench_feasible
+        from coordinator.model.robot import load_robot
+        from coordinator.model.statics import wrench_feasible
 
         robot = load_robot(args.robot)
         inside = lambda points: wrench_feasible(robot, points)  # noqa: E731

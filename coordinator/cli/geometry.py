@@ -18,10 +18,10 @@ import numpy as np
 
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, Refusal
-from coordinator.kinematics import cable_rates, forward_kinematics, inverse_kinematics
-from coordinator.robot import Robot, load_robot
-from coordinator.statics import cable_tensions, equilibrium_feasible
-from coordinator.workspace import feasible_points, length_margins_m, pairs_not_above
+from coordinator.model.kinematics import cable_rates, forward_kinematics, inverse_kinematics
+from coordinator.model.robot import Robot, load_robot
+from coordinator.model.statics import cable_tensions, equilibrium_feasible
+from coordinator.model.workspace import feasible_points, length_margins_m, pairs_not_above
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -33,13 +33,26 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from coordinator.calibration import calibrate_from_ground, ground_report, ground_report_text, suggest_ground_points
-from coordinator.calibration_design import DEFAULT_CANDIDATE_SPACING_M, candidate_points
-from coordinator.calibration_guided import (
+from coordinator.calibration.design import DEFAULT_CANDIDATE_SPACING_M, candidate_points
+from coordinator.calibration.guided import (
     calibrated_robot_path,
     next_point_name,
     pole_top_shifts_m,
     read_pair_lengths,
+)
+from coordinator.calibration.measurements import (
+    DEFAULT_LENGTH_SIGMA_M,
+    DEFAULT_SURVEY_SIGMA_M,
+    GroundPoint,
+    Measurements,
+    load_measurements,
+    save_measurements,
+)
+from coordinator.calibration.workflow import (
+    calibrate_from_ground,
+    ground_report,
+    ground_report_text,
+    suggest_ground_points,
 )
 from coordinator.cli.calibrate import _stamp, _write_reports
 from coordinator.cli.fleet import (
@@ -52,16 +65,8 @@ from coordinator.cli.fleet import (
 )
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError, Refusal
-from coordinator.measurements import (
-    DEFAULT_LENGTH_SIGMA_M,
-    DEFAULT_SURVEY_SIGMA_M,
-    GroundPoint,
-    Measurements,
-    load_measurements,
-    save_measurements,
-)
-from coordinator.robot import Robot, load_robot, save_robot
-from firmware_host import protocol as p
+from coordinator.model.robot import Robot, load_robot, save_robot
+from firmware_host.wire import protocol as p
 
 PROMPT = "> "
 # A nudge is a fine correction over the mark, not a move across the site.

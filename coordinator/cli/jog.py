@@ -6,7 +6,7 @@ Keys (the terminal in cbreak mode: one key at a time, no echo; restored on exit)
     cartesian:  arrows move the control point in x (right/left) and y (up/down), PgUp/PgDn in z, at R m/s
     any other key: stop                q, Ctrl-C, Ctrl-D: stop and quit
 
-A held key is inferred from the terminal's key repeats (``coordinator.keyjog``). While it is held, a
+A held key is inferred from the terminal's key repeats (``coordinator.motion.jog_lease``). While it is held, a
 ``JogRequest`` (or ``CartesianJogRequest``) of ``REQUEST_S`` is sent every ``REFRESH_S``, so the coordinator
 keeps the winches moving only while the requests keep coming; the coordinator's and the trucks' own
 dead-man leases stop them if this program or its link dies. When the hold ends (silence, another key,
@@ -31,8 +31,8 @@ import msgspec
 
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError
-from coordinator.keyjog import DEFAULT_FIRST_LEASE_S, DEFAULT_REPEAT_LEASE_S, KeyRepeatLease, LeaseTiming
-from firmware_host import protocol as p
+from coordinator.motion.jog_lease import DEFAULT_FIRST_LEASE_S, DEFAULT_REPEAT_LEASE_S, KeyRepeatLease, LeaseTiming
+from firmware_host.wire import protocol as p
 
 REFRESH_S = 0.1  # a request this often while a key is held
 REQUEST_S = 0.3  # each request keeps the jog alive this long: three refreshes may be lost

@@ -50,10 +50,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _truck(args: argparse.Namespace) -> Iterator[Any]:
     """Booted agent (cycle running, nothing enabled); errors mapped to InputError / Refusal."""
     from firmware_host.agent import TruckAgent
-    from firmware_host.canbus import BusUnavailable
+    from firmware_host.can.bus import BusUnavailable
+    from firmware_host.can.drive import DriveError
     from firmware_host.config import TruckConfigError, load_truck_config
-    from firmware_host.drive import DriveError
-    from firmware_host.executor import MotionRefused
+    from firmware_host.control.executor import MotionRefused
 
     world = None
     try:

@@ -19,9 +19,9 @@ from typing import Any
 
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, Refusal
-from coordinator.robot import load_robot
-from coordinator.statics import Wrench
-from coordinator.workspace import (
+from coordinator.model.robot import load_robot
+from coordinator.model.statics import Wrench
+from coordinator.model.workspace import (
     DEFAULT_STEP_M,
     WorkspaceSlice,
     default_heights_m,

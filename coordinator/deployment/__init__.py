@@ -1,0 +1,1 @@
+"""Where to park the trucks so the workspace covers the search area."""

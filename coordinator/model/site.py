@@ -1,0 +1,350 @@
+"""The site file: the local frame, the search area and the trucks present; load, validate, save.
+
+A site file (TOML) anchors every RDCR coordinate at a disaster site::
+
+    name = "paper-example"
+
+    [frame]                        # local frame: x east, y north, z up (WGS-84 ellipsoidal origin)
+    origin_latitude_deg = 47.3769
+    origin_longitude_deg = 8.5417
+    origin_height_m = 460.0
+
+    [search_area]                  # either polygon_m (local metres) or geojson (a file, lon/lat)
+    polygon_m = [[-12.5, -7.2], [12.5, -7.2], [0.0, 14.4]]
+    # geojson = "area.geojson"     # relative to the site file; its outer ring is converted to local
+
+    [[truck]]
+    name = "t1"
+    position_m = [-25.0, -14.43, 0.0]   # optional: where it is parked (pole base)
+    heading_deg = 90.0                  # optional: truck heading, degrees clockwise from north
+
+The polygon is kept as a list of [x, y] metres, counter-clockwise, without a repeated closing vertex.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from coordinator.errors import InputError
+from coordinator.model.geodesy import LocalFrame
+from coordinator.model.robot import _name, _number, _vector, _where
+
+# A search area smaller than this is surely a unit or typing mistake.
+MIN_AREA_M2 = 1.0
+
+
+@dataclass(frozen=True)
+class Truck:
+    """A truck present at the site, with where it is parked if known."""
+
+    name: str
+    position_m: tuple[float, float, float] | None = None
+    heading_deg: float | None = None  # clockwise from north
+
+
+@dataclass(frozen=True)
+class Site:
+    """A validated site description."""
+
+    name: str
+    frame: LocalFrame
+    search_area_m: np.ndarray  # (k, 2) counter-clockwise polygon, local metres
+    trucks: tuple[Truck, ...]
+    search_area_source: str = "polygon_m"  # or the GeoJSON file it was read from
+    source: str = field(default="<memory>", compare=False)
+
+    @property
+    def truck_names(self) -> list[str]:
+        """Truck names in file order."""
+        return [truck.name for truck in self.trucks]
+
+    def truck(self, name: str) -> Truck:
+        """The truck of that name; InputError naming the trucks present otherwise."""
+        for truck in self.trucks:
+            if truck.name == name:
+                return truck
+        raise InputError(f"{self.source}: unknown truck '{name}' (trucks present: {', '.join(self.truck_names)})")
+
+    @property
+    def area_m2(self) -> float:
+        """Area of the search polygon."""
+        return polygon_area_m2(self.search_area_m)
+
+    def contains(self, points_xy_m: np.ndarray) -> np.ndarray:
+        """Whether each point (N, 2) or (N, 3) (z ignored) lies inside the search area (boundary counts)."""
+        return polygon_contains(self.search_area_m, points_xy_m)
+
+
+# ----------------------------------------------------------------------------------------- polygons
+
+
+def polygon_area_m2(polygon_m: np.ndarray) -> float:
+    """Signed area (positive when counter-clockwise) of a polygon (k, 2), shoelace formula."""
+    x, y = polygon_m[:, 0], polygon_m[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def polygon_contains(polygon_m: np.ndarray, points_m: np.ndarray, edge_tolerance_m: float = 1e-9) -> np.ndarray:
+    """Point-in-polygon (even-odd ray casting) for points (N, >=2); points on an edge count as inside."""
+    points = np.asarray(points_m, dtype=float).reshape(-1, np.shape(points_m)[-1])[:, :2]
+    px, py = points[:, 0][:, None], points[:, 1][:, None]
+    ax, ay = polygon_m[:, 0][None, :], polygon_m[:, 1][None, :]
+    bx, by = np.roll(polygon_m[:, 0], -1)[None, :], np.roll(polygon_m[:, 1], -1)[None, :]
+    crosses = (ay > py) != (by > py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = ax + (py - ay) * (bx - ax) / (by - ay)
+    inside = np.count_nonzero(crosses & (px < x_at), axis=1) % 2 == 1
+    return inside | (distance_to_polygon_m(polygon_m, points) <= edge_tolerance_m)
+
+
+def _segments_cross(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> bool:
+    def orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
+        return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+
+    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
+    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
+    return d1 * d2 < 0 and d3 * d4 < 0
+
+
+def validate_polygon(points: Any, source: str, context: str) -> np.ndarray:
+    """A search polygon from a list of [x, y]: finite, >= 3 vertices, simple, non-zero area; made CCW."""
+    if not isinstance(points, list | tuple) or len(points) < 3:
+        raise InputError(f"{_where(source, context)}: expected a list of at least 3 [x, y] vertices, got {points!r}")
+    vertices = []
+    for k, point in enumerate(points):
+        if not isinstance(point, list | tuple) or len(point) != 2:
+            raise InputError(f"{_where(source, context)}[{k}]: expected [x, y], got {point!r}")
+        vertices.append([_number(v, source, f"{context}[{k}][{j}]") for j, v in enumerate(point)])
+    polygon = np.array(vertices)
+    if len(polygon) > 3 and np.allclose(polygon[0], polygon[-1]):
+        polygon = polygon[:-1]  # a closed ring (GeoJSON style)
+    for k in range(len(polygon)):
+        if np.allclose(polygon[k], polygon[(k + 1) % len(polygon)]):
+            raise InputError(f"{_where(source, context)}: vertices {k} and {(k + 1) % len(polygon)} coincide")
+    count = len(polygon)
+    for i in range(count):
+        for j in range(i + 2, count):
+            if i == 0 and j == count - 1:
+                continue  # adjacent through the closing edge
+            if _segments_cross(polygon[i], polygon[(i + 1) % count], polygon[j], polygon[(j + 1) % count]):
+                raise InputError(
+                    f"{_where(source, context)}: the polygon crosses itself (edge {i}-{(i + 1) % count} "
+                    f"and edge {j}-{(j + 1) % count})"
+                )
+    area = polygon_area_m2(polygon)
+    if abs(area) < MIN_AREA_M2:
+        raise InputError(f"{_where(source, context)}: the polygon's area is {abs(area):.3g} m^2 (degenerate)")
+    return polygon if area > 0 else polygon[::-1].copy()
+
+
+def _geojson_ring(path: Path, source: str) -> list[list[float]]:
+    """The outer ring [[lon, lat], ...] of the single polygon in a GeoJSON file."""
+    try:
+        data = json.loads(path.read_text())
+    except OSError as error:
+        raise InputError(f"{source}: search_area.geojson: cannot read {path}: {error.strerror or error}") from None
+    except json.JSONDecodeError as error:
+        raise InputError(f"{source}: search_area.geojson: {path} is not valid JSON: {error}") from None
+    geometry = data
+    if isinstance(data, Mapping) and data.get("type") == "FeatureCollection":
+        features = data.get("features")
+        if not isinstance(features, list) or len(features) != 1:
+            count = len(features) if isinstance(features, list) else "no"
+            raise InputError(f"{source}: {path}: expected exactly one polygon feature, found {count}")
+        geometry = features[0]
+    if isinstance(geometry, Mapping) and geometry.get("type") == "Feature":
+        geometry = geometry.get("geometry")
+    if not isinstance(geometry, Mapping) or geometry.get("type") != "Polygon":
+        kind = geometry.get("type") if isinstance(geometry, Mapping) else type(geometry).__name__
+        raise InputError(f"{source}: {path}: expected a GeoJSON Polygon, got {kind!r}")
+    rings = geometry.get("coordinates")
+    if not isinstance(rings, list) or not rings:
+        raise InputError(f"{source}: {path}: the polygon has no coordinates")
+    if len(rings) > 1:
+        raise InputError(f"{source}: {path}: polygons with holes are not supported (found {len(rings) - 1} hole(s))")
+    ring = rings[0]
+    if not isinstance(ring, list) or not all(isinstance(p, list) and len(p) in (2, 3) for p in ring):
+        raise InputError(f"{source}: {path}: expected the ring as [[lon, lat], ...]")
+    for k, point in enumerate(ring):
+        lon = _number(point[0], source, f"{path} vertex {k} longitude")
+        lat = _number(point[1], source, f"{path} vertex {k} latitude")
+        if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
+            raise InputError(f"{source}: {path} vertex {k}: [lon, lat] out of range: {point[:2]!r}")
+    return [[float(p[0]), float(p[1])] for p in ring]
+
+
+# ----------------------------------------------------------------------------------------- parsing
+
+
+def _parse_frame(table: Any, source: str) -> LocalFrame:
+    if not isinstance(table, Mapping):
+        raise InputError(f"{source}: [frame] must be a table")
+    allowed = {"origin_latitude_deg", "origin_longitude_deg", "origin_height_m"}
+    unknown = set(table) - allowed
+    if unknown:
+        raise InputError(f"{source}: frame: unknown field(s) {sorted(unknown)} (axes are fixed: x east, y north, z up)")
+    values = {}
+    for key in sorted(allowed):
+        if key not in table:
+            raise InputError(f"{source}: frame: missing field '{key}'")
+        values[key] = _number(table[key], source, f"frame.{key}")
+    if not -90.0 <= values["origin_latitude_deg"] <= 90.0:
+        raise InputError(
+            f"{source}: frame.origin_latitude_deg: must be in [-90, 90], got {values['origin_latitude_deg']}"
+        )
+    if not -180.0 <= values["origin_longitude_deg"] <= 180.0:
+        raise InputError(
+            f"{source}: frame.origin_longitude_deg: must be in [-180, 180], got {values['origin_longitude_deg']}"
+        )
+    if not -1000.0 <= values["origin_height_m"] <= 10000.0:
+        raise InputError(f"{source}: frame.origin_height_m: implausible ellipsoidal height {values['origin_height_m']}")
+    return LocalFrame(values["origin_latitude_deg"], values["origin_longitude_deg"], values["origin_height_m"])
+
+
+def _parse_search_area(table: Any, frame: LocalFrame, source: str, base_dir: Path | None) -> tuple[np.ndarray, str]:
+    if not isinstance(table, Mapping):
+        raise InputError(f"{source}: [search_area] must be a table")
+    unknown = set(table) - {"polygon_m", "geojson"}
+    if unknown:
+        raise InputError(f"{source}: search_area: unknown field(s) {sorted(unknown)}")
+    if ("polygon_m" in table) == ("geojson" in table):
+        raise InputError(f"{source}: search_area: give exactly one of 'polygon_m' (local metres) or 'geojson' (a file)")
+    if "polygon_m" in table:
+        return validate_polygon(table["polygon_m"], source, "search_area.polygon_m"), "polygon_m"
+    reference = table["geojson"]
+    if not isinstance(reference, str) or not reference:
+        raise InputError(f"{source}: search_area.geojson: expected a file name, got {reference!r}")
+    path = Path(reference)
+    if not path.is_absolute() and base_dir is not None:
+        path = base_dir / path
+    ring = np.array(_geojson_ring(path, source))
+    local = frame.to_local(ring[:, 1], ring[:, 0], np.full(len(ring), frame.origin_height_m))
+    return validate_polygon(local[:, :2].tolist(), source, f"search_area.geojson ({path})"), str(path)
+
+
+def _parse_truck(index: int, table: Any, source: str) -> Truck:
+    context = f"truck {index + 1}"
+    if not isinstance(table, Mapping):
+        raise InputError(f"{source}: {context}: expected a [[truck]] table")
+    unknown = set(table) - {"name", "position_m", "heading_deg"}
+    if unknown:
+        raise InputError(f"{source}: {context}: unknown field(s) {sorted(unknown)}")
+    if "name" not in table:
+        raise InputError(f"{source}: {context}: missing field 'name'")
+    name = _name(table["name"], source, f"{context}.name")
+    context = f"truck {index + 1} ({name})"
+    position = None
+    if "position_m" in table:
+        position = tuple(float(v) for v in _vector(table["position_m"], source, f"{context}.position_m"))
+    heading = None
+    if "heading_deg" in table:
+        heading = _number(table["heading_deg"], source, f"{context}.heading_deg") % 360.0
+    return Truck(name, position, heading)
+
+
+def parse_site(data: Mapping[str, Any], source: str = "<site>", base_dir: Path | None = None) -> Site:
+    """Validate a site description given as parsed TOML; raise InputError naming the bad field."""
+    unknown = set(data) - {"name", "frame", "search_area", "truck"}
+    if unknown:
+        raise InputError(f"{source}: unknown top-level field(s) {sorted(unknown)}")
+    if "name" not in data:
+        raise InputError(f"{source}: missing field 'name'")
+    name = data["name"]
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{source}: 'name' must be a non-empty string")
+    if "frame" not in data:
+        raise InputError(f"{source}: missing table [frame]")
+    frame = _parse_frame(data["frame"], source)
+    if "search_area" not in data:
+        raise InputError(f"{source}: missing table [search_area]")
+    polygon, area_source = _parse_search_area(data["search_area"], frame, source, base_dir)
+    truck_tables = data.get("truck")
+    if not isinstance(truck_tables, list) or not truck_tables:
+        raise InputError(f"{source}: a site needs at least one [[truck]] table")
+    trucks = tuple(_parse_truck(i, table, source) for i, table in enumerate(truck_tables))
+    names = [truck.name for truck in trucks]
+    for index, truck_name in enumerate(names):
+        if truck_name in names[:index]:
+            raise InputError(f"{source}: truck {index + 1}: duplicate truck name '{truck_name}'")
+    return Site(name, frame, polygon, trucks, area_source, source)
+
+
+def load_site(path: str | Path) -> Site:
+    """Read and validate a site file; every problem is an InputError naming the file and field."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise InputError(f"cannot read site file {path}: {error.strerror or error}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path}: not valid TOML: {error}") from None
+    return parse_site(data, source=str(path), base_dir=path.parent)
+
+
+def site_to_dict(site: Site) -> dict[str, Any]:
+    """The site as plain data in the file's schema (the polygon always as local ``polygon_m``)."""
+    trucks = []
+    for truck in site.trucks:
+        entry: dict[str, Any] = {"name": truck.name}
+        if truck.position_m is not None:
+            entry["position_m"] = list(truck.position_m)
+        if truck.heading_deg is not None:
+            entry["heading_deg"] = truck.heading_deg
+        trucks.append(entry)
+    return {
+        "name": site.name,
+        "frame": {
+            "origin_latitude_deg": site.frame.origin_latitude_deg,
+            "origin_longitude_deg": site.frame.origin_longitude_deg,
+            "origin_height_m": site.frame.origin_height_m,
+        },
+        "search_area": {"polygon_m": site.search_area_m.tolist()},
+        "truck": trucks,
+    }
+
+
+def save_site(site: Site, path: str | Path, *, overwrite: bool = False) -> Path:
+    """Write a site file; refuse to replace an existing file unless ``overwrite`` is set."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise InputError(f"{path} exists; refusing to overwrite it (choose another output)")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(tomli_w.dumps(site_to_dict(site)))
+    tmp.replace(path)
+    return path
+
+
+def distance_to_polygon_m(polygon_m: np.ndarray, points_m: np.ndarray) -> np.ndarray:
+    """Distance (N,) from each point to the polygon's boundary (0 on it), for margins and messages."""
+    points = np.asarray(points_m, dtype=float).reshape(-1, np.shape(points_m)[-1])[:, :2]
+    a = polygon_m[None, :, :]
+    b = np.roll(polygon_m, -1, axis=0)[None, :, :]
+    edge = b - a
+    t = np.clip(np.einsum("nkj,nkj->nk", points[:, None, :] - a, edge) / np.einsum("nkj,nkj->nk", edge, edge), 0, 1)
+    nearest = a + t[:, :, None] * edge
+    return np.min(np.linalg.norm(points[:, None, :] - nearest, axis=2), axis=1)
+
+
+__all__ = [
+    "MIN_AREA_M2",
+    "Site",
+    "Truck",
+    "distance_to_polygon_m",
+    "load_site",
+    "parse_site",
+    "polygon_area_m2",
+    "polygon_contains",
+    "save_site",
+    "site_to_dict",
+    "validate_polygon",
+]

@@ -1,0 +1,1 @@
+"""Motion: ruckig planning to cable-space trajectories, running a move, jog leases."""

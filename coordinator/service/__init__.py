@@ -1,0 +1,1 @@
+"""`rdcr-coordinator`: the operator request service and its link to the trucks."""

@@ -1,0 +1,1 @@
+"""One winch per cycle: executor, control loop, guards, setpoint sources, drum model."""

@@ -1,0 +1,1 @@
+"""What both services need from the operating system; imports no CAN and no Zenoh."""

@@ -1,0 +1,1 @@
+"""The wire contract both sides import: keys, messages, signing, transport rules, stop ramps."""

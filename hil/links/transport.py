@@ -1,0 +1,44 @@
+"""HIL links: the drive side of a truck bus plus the ``BusConfig`` with which the agent opens it.
+
+``make_link("virtual" | "slcan" | "socketcan", name)`` gives the emulated drives their bus and tells
+the agent how to reach it; the agent then opens it with ``firmware_host.can.bus.open_bus``, the same
+factory it uses in the field. virtual: in-process python-can channel. slcan: a pseudo-terminal whose
+follower path the agent opens like a USB-CAN adapter (crosses processes). socketcan: a real
+interface, when the kernel has one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import can
+
+from firmware_host.can.bus import BusUnavailable, socketcan_unavailable_reason
+from firmware_host.config import BusConfig
+from hil.links.slcan_pty import SlcanPtyBus
+
+TRANSPORTS = ("virtual", "slcan", "socketcan")
+
+
+@dataclasses.dataclass
+class Link:
+    """One truck bus: the emulated drives' end and the agent's way in."""
+
+    drive_bus: can.BusABC
+    agent_bus: BusConfig
+
+
+def make_link(transport: str, name: str, sleep_after_open_s: float = 0.05) -> Link:
+    """Create the drive end of a bus named ``name`` over ``transport``."""
+    if transport == "virtual":
+        bus = can.Bus(interface="virtual", channel=name, receive_own_messages=False)
+        return Link(bus, BusConfig("virtual", name))
+    if transport == "slcan":
+        pty_bus = SlcanPtyBus(channel=name)
+        return Link(pty_bus, BusConfig("slcan", pty_bus.port_path, sleep_after_open_s=sleep_after_open_s))
+    if transport == "socketcan":
+        reason = socketcan_unavailable_reason()
+        if reason is not None:
+            raise BusUnavailable(reason)
+        return Link(can.Bus(interface="socketcan", channel=name), BusConfig("socketcan", name))
+    raise ValueError(f"unknown transport {transport!r}; known: {', '.join(TRANSPORTS)}")

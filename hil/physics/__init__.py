@@ -1,0 +1,1 @@
+"""The physical world: the platform on its cables, the tether's load, measurements on the truth."""
