@@ -20,7 +20,7 @@ from coordinator.model.site import load_site
 from coordinator.motion.planner import plan_move
 from coordinator.service.coordinator import Coordinator
 from coordinator.zenoh_session import free_tcp_endpoint, open_session
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -62,7 +62,7 @@ from coordinator.model.robot import load_robot
 from coordinator.motion.path_runner import MotionConfig
 from coordinator.service.clocks import request_clock_sample
 from coordinator.zenoh_session import open_session
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet, all_present, bring_up, start_move, status, wait_move_end, wait_ready, wait_status
 from hil.physics.measure import Deviation, PlantLog, distance_to_polyline

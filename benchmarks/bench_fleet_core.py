@@ -24,8 +24,8 @@ from benchmarks.common import Row, best_time_s, format_table, write_results
 from coordinator.model.robot import load_robot
 from coordinator.motion.planner import PlannerConfig, _sample_segments, plan_chunks, plan_move
 from firmware_host.control.trajectory import HermiteTrajectory
+from firmware_host.wire import CommandVerifier, Outbox, truck_key, unpack
 from firmware_host.wire.key_file import Keyring
-from firmware_host.wire.protocol import CommandVerifier, Outbox, truck_key, unpack
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "paper-triangle.toml"
 START_M = np.array([0.0, 0.0, 2.0])

@@ -28,6 +28,7 @@ from typing import Any
 
 import zenoh
 
+from firmware_host import wire as p
 from firmware_host.agent import TruckAgent
 from firmware_host.can.drive import DriveError
 from firmware_host.control.executor import MotionRefused, WinchStatus
@@ -35,7 +36,6 @@ from firmware_host.control.playback import PlaybackError, TrajectoryPlayback
 from firmware_host.control.trajectory import TrajectoryError
 from firmware_host.gnss import GnssError, measure_position
 from firmware_host.runtime.scheduling import realtime_threads
-from firmware_host.wire import protocol as p
 from firmware_host.wire.key_file import Keyring, load_keyring
 from firmware_host.wire.transport import open_session, undeclare_all
 

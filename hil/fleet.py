@@ -46,7 +46,7 @@ import tomli_w
 
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import Robot, load_robot
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file
 from firmware_host.wire.transport import free_tcp_endpoint
 from hil.links.link_proxy import RemoteLink

@@ -27,9 +27,9 @@ from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import Robot
 from coordinator.model.statics import cable_tensions
 from coordinator.zenoh_session import open_session
+from firmware_host import wire as p
 from firmware_host.control.playback import PlaybackError, TrajectoryPlayback
 from firmware_host.runtime.clock import Clock
-from firmware_host.wire import protocol as p
 from firmware_host.wire.key_file import Keyring
 
 ROOT = Path(__file__).resolve().parent.parent

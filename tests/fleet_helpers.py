@@ -22,7 +22,7 @@ import numpy as np
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.model.robot import Robot, load_robot
 from coordinator.zenoh_session import open_session
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import Keyring, load_keyring
 from hil.fleet import (
     STALL_FAULTS,

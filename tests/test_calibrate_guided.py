@@ -32,7 +32,7 @@ from coordinator.calibration.measurements import load_measurements
 from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run as run_rdcr
 from coordinator.model.robot import load_robot, save_robot
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet, all_homed, all_present, home_all, start_move, wait_move_end, wait_status
 

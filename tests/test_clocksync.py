@@ -15,7 +15,7 @@ from coordinator.errors import InputError, Refusal
 from coordinator.service.clocks import ClockEstimate, ClockEstimator, ClockPoller, ClockSample, request_clock_sample
 from coordinator.zenoh_session import check_endpoint, free_tcp_endpoint, open_session, session_config
 from firmware_host.runtime.clock import Clock
-from firmware_host.wire.protocol import Outbox, declare_clock_responder, truck_key
+from firmware_host.wire import Outbox, declare_clock_responder, truck_key
 
 SITE = "test-site"
 

@@ -22,7 +22,7 @@ from coordinator.model.robot import load_robot
 from coordinator.motion.path_runner import MotionConfig
 from coordinator.service.audit import read_audit_log
 from coordinator.zenoh_session import free_tcp_endpoint
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file
 from firmware_host.wire.timescale import ramp_extent_s
 

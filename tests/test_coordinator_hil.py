@@ -15,7 +15,7 @@ from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import load_robot
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet
 

@@ -19,7 +19,7 @@ from coordinator.model.robot import load_robot, save_robot
 from coordinator.service.audit import read_audit_log
 from coordinator.service.coordinator import main
 from coordinator.zenoh_session import free_tcp_endpoint
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file, load_keyring
 
 

@@ -27,7 +27,7 @@ from fleet_helpers import (
 )
 
 from coordinator.service.clocks import request_clock_sample
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import Keyring
 from hil.fleet import all_homed, wait_status
 

@@ -17,11 +17,11 @@ import pytest
 
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.motion.planner import PlannerConfig, plan_chunks, plan_move
+from firmware_host import wire as p
 from firmware_host.agent import TruckAgent
 from firmware_host.config import load_truck_config
 from firmware_host.fleet_link import TruckFleetLink
 from firmware_host.runtime.clock import Clock
-from firmware_host.wire import protocol as p
 from firmware_host.wire.key_file import generate_key_file
 from firmware_host.wire.transport import free_tcp_endpoint, open_session
 from hil.site_world import SiteWorld

@@ -14,8 +14,8 @@ from truck_helpers import hil_truck, make_config
 from coordinator.cli.main import run
 from coordinator.model.robot import load_robot
 from coordinator.model.site import load_site
+from firmware_host import wire as p
 from firmware_host.fleet_link import TruckFleetLink
-from firmware_host.wire import protocol as p
 from firmware_host.wire.key_file import generate_key_file
 from firmware_host.wire.transport import free_tcp_endpoint, open_session
 from hil.gps import GpsConfig, GpsEmulator

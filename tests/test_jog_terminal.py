@@ -31,7 +31,7 @@ from coordinator.model.kinematics import cable_rates
 from coordinator.model.robot import load_robot
 from coordinator.motion.jog_lease import KeyRepeatLease, LeaseTiming
 from coordinator.zenoh_session import free_tcp_endpoint
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file, load_keyring
 
 RDCR = [sys.executable, "-c", "from coordinator.cli.main import main; main()"]

@@ -19,10 +19,10 @@ from coordinator.motion.planner import (
     plan_move,
     plan_path,
 )
+from firmware_host import wire as protocol
 from firmware_host.control.playback import TrajectoryPlayback
 from firmware_host.control.setpoints import Setpoint
 from firmware_host.control.trajectory import HermiteTrajectory, TrajectoryError
-from firmware_host.wire import protocol
 from firmware_host.wire.timescale import (
     MAX_CATCH_UP_S,
     latest_authority_s,

@@ -20,8 +20,8 @@ from coordinator.model.robot import GRAVITY_MPS2, load_robot
 from coordinator.model.site import load_site
 from coordinator.service.coordinator import Coordinator
 from coordinator.zenoh_session import free_tcp_endpoint, open_session
+from firmware_host import wire as p
 from firmware_host.runtime.clock import Clock
-from firmware_host.wire import protocol as p
 from firmware_host.wire.key_file import Keyring, generate_key_file
 
 AGENT = "ee"

@@ -7,7 +7,7 @@ robot file keeps the parallelogram model (pulleys = pole top -+ half the attachm
 measured crossbar is compared with it: the misalignment (and what it does to the platform, from
 ``alignment``) is reported, and beyond ``max_misalignment_deg`` the calibration is refused until the
 crossbar is turned. The reader (``firmware_host.gnss``, shared with the truck agents) is not imported
-here (coordinator imports only firmware_host.wire.protocol): its ``AveragedFix`` fits ``AveragedPosition``.
+here (coordinator imports only firmware_host.wire): its ``AveragedFix`` fits ``AveragedPosition``.
 """
 
 from __future__ import annotations

@@ -122,7 +122,7 @@ def _receiver_fix(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
 def _fleet_fixes(args: argparse.Namespace, robot: Any, site: Any) -> tuple[dict[str, Any], dict[str, Any], str]:
     """``--fleet``: the latest fix each truck agent publishes; pairs of trucks that sent none are left out."""
     from coordinator.zenoh_session import open_session
-    from firmware_host.wire import protocol as p
+    from firmware_host import wire as p
 
     trucks = [pair.truck for pair in robot.pairs]
     shared = sorted({truck for truck in trucks if trucks.count(truck) > 1})

@@ -29,7 +29,7 @@ from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, Refusal
 from coordinator.model.robot import load_robot
 from coordinator.model.site import load_site
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import load_keyring
 from hil.physics.measure import PlantLog, deviation_stats, distance_to_polyline
 

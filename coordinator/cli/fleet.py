@@ -39,7 +39,7 @@ import numpy as np
 from coordinator.cli.jog import add_hold_flags, hold_jog
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import KeyFileError, Keyring, load_keyring
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"

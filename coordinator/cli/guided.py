@@ -66,7 +66,7 @@ from coordinator.cli.fleet import (
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.model.robot import Robot, load_robot, save_robot
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 
 PROMPT = "> "
 # A nudge is a fine correction over the mark, not a move across the site.

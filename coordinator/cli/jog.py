@@ -32,7 +32,7 @@ import msgspec
 from coordinator.cli.main import CommandResult, finite_float
 from coordinator.errors import InputError, RdcrError
 from coordinator.motion.jog_lease import DEFAULT_FIRST_LEASE_S, DEFAULT_REPEAT_LEASE_S, KeyRepeatLease, LeaseTiming
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 
 REFRESH_S = 0.1  # a request this often while a key is held
 REQUEST_S = 0.3  # each request keeps the jog alive this long: three refreshes may be lost

@@ -19,7 +19,7 @@ from typing import Any
 
 from coordinator.cli.fleet import CoordinatorClient, checked, client_from_args, connection_flags, request_body
 from coordinator.cli.main import CommandResult, finite_float
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 
 _WAIT_POLL_S = 0.2
 _WAIT_LIMIT_S = 3600.0

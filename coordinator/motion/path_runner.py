@@ -45,7 +45,7 @@ import numpy as np
 from coordinator.errors import InputError, Refusal
 from coordinator.motion.planner import CablePlan, plan_chunks
 from coordinator.service.fleet_link import FleetLink
-from firmware_host.wire.protocol import QUICK_STOP_LEAD_S, STOP_LEAD_S, Authority, Jog, SetModel, Stop, TrajectoryChunk
+from firmware_host.wire import QUICK_STOP_LEAD_S, STOP_LEAD_S, Authority, Jog, SetModel, Stop, TrajectoryChunk
 from firmware_host.wire.timescale import latest_authority_s, ramp_extent_s
 
 log = logging.getLogger(__name__)

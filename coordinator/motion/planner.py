@@ -29,7 +29,7 @@ from coordinator.errors import InputError, Refusal
 from coordinator.model.kinematics import cable_rates, inverse_kinematics
 from coordinator.model.robot import Robot
 from coordinator.model.statics import cable_tensions
-from firmware_host.wire.protocol import (
+from firmware_host.wire import (
     MAX_CATCH_UP_S,
     RAMP_PEAK_SLOWDOWN,
     TrajectoryChunk,

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coordinator.errors import Refusal
-from firmware_host.wire.protocol import ClockReply, ClockRequest, Outbox, ProtocolError, truck_key, unpack
+from firmware_host.wire import ClockReply, ClockRequest, Outbox, ProtocolError, truck_key, unpack
 
 logger = logging.getLogger(__name__)
 

@@ -53,10 +53,10 @@ from coordinator.service.fleet_link import FleetConfig, FleetLink
 from coordinator.service.installed_model import InstalledModelStore
 from coordinator.service.tether import TetherConfig, TetherControl
 from coordinator.zenoh_session import open_session
+from firmware_host import wire as p
 from firmware_host.runtime.scheduling import enter_realtime_process
 from firmware_host.runtime.sdnotify import ServiceNotifier
 from firmware_host.runtime.stop_signals import StopSignals
-from firmware_host.wire import protocol as p
 from firmware_host.wire.key_file import KeyFileError, Keyring, load_keyring
 from firmware_host.wire.transport import undeclare_all
 

@@ -23,7 +23,7 @@ from coordinator.errors import RdcrError
 from coordinator.model.kinematics import DEFAULT_FK_TOLERANCE_M, forward_kinematics, jacobian
 from coordinator.model.robot import Robot
 from coordinator.model.statics import cable_tensions
-from firmware_host.wire.protocol import Estimate
+from firmware_host.wire import Estimate
 
 log = logging.getLogger(__name__)
 

@@ -28,7 +28,7 @@ import msgspec
 import zenoh
 
 from coordinator.service.clocks import ClockEstimate, ClockPoller
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 from firmware_host.wire.key_file import Keyring
 from firmware_host.wire.transport import undeclare_all
 

@@ -33,7 +33,7 @@ from coordinator.errors import InputError, Refusal
 from coordinator.model.robot import GRAVITY_MPS2, Robot
 from coordinator.service.estimator import Estimator
 from coordinator.service.fleet_link import FleetLink, TruckView
-from firmware_host.wire import protocol as p
+from firmware_host import wire as p
 
 TETHER_ROLE = "tether"
 

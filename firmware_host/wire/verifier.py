@@ -1,0 +1,122 @@
+"""The truck's gate for commands: signature, freshness, replay and schema checks (``CommandVerifier``)."""
+
+from __future__ import annotations
+
+import hmac
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from firmware_host.wire.codec import Message, compute_mac, decode_body, decode_envelope, decode_header
+from firmware_host.wire.errors import ProtocolError, Reason
+from firmware_host.wire.key_file import Keyring
+from firmware_host.wire.messages import Command, Header
+
+DEFAULT_WINDOW_S = 2.0
+_RETIRED_EPOCHS_KEPT = 16
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The outcome of checking one payload: accepted with its message, or a Reason and a detail."""
+
+    accepted: bool
+    reason: str
+    detail: str = ""
+    message: Message | None = None
+
+
+@dataclass
+class _SenderState:
+    epoch: int
+    last_seq: int
+    retired: deque[int]
+
+
+class CommandVerifier:
+    """The truck's gate for commands: signature, freshness, replay, schema; never raises, counts rejections.
+
+    A command is accepted when its MAC checks with a key of the keyring, its header time is within
+    ``window_s`` of ``clock()`` (the truck's clock), and its (epoch, seq) is new: a higher seq in the
+    sender's current epoch, or an epoch never seen (a restarted sender), which retires the previous one.
+    """
+
+    def __init__(
+        self,
+        keyring: Keyring,
+        *,
+        clock: Callable[[], float] = time.time,
+        window_s: float = DEFAULT_WINDOW_S,
+        expected: Any = Command,
+    ) -> None:
+        if not window_s > 0:
+            raise ValueError(f"window_s must be > 0, got {window_s}")
+        self.keyring = keyring
+        self.clock = clock
+        self.window_s = window_s
+        self.expected = expected
+        self.counts: Counter[str] = Counter()
+        self._senders: dict[str, _SenderState] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def rejected(self) -> int:
+        """Total rejected payloads."""
+        return sum(count for reason, count in self.counts.items() if reason != Reason.ACCEPTED)
+
+    def verify(self, payload: Any, key_expr: str) -> Verdict:
+        """Check one payload received on ``key_expr``; the verdict is counted under its reason."""
+        try:
+            message = self._check(payload, str(key_expr))
+        except ProtocolError as error:
+            verdict = Verdict(False, error.reason, error.detail)
+        except Exception as error:  # a subscriber callback must never raise
+            verdict = Verdict(False, Reason.MALFORMED, f"unexpected {type(error).__name__}: {error}")
+        else:
+            verdict = Verdict(True, Reason.ACCEPTED, "", message)
+        with self._lock:
+            self.counts[verdict.reason] += 1
+        return verdict
+
+    def _check(self, payload: Any, key_expr: str) -> Message:
+        envelope, header_bytes, body_bytes = decode_envelope(payload)
+        if envelope.auth is None:
+            raise ProtocolError(Reason.UNSIGNED, "command carries no signature")
+        key = self.keyring.keys.get(envelope.auth.key_id)
+        if key is None:
+            raise ProtocolError(Reason.UNKNOWN_KEY, f"key id {envelope.auth.key_id!r} is not in {self.keyring.source}")
+        expected_mac = compute_mac(key, key_expr, envelope.auth.key_id, header_bytes, body_bytes)
+        if not hmac.compare_digest(expected_mac, envelope.auth.mac):
+            raise ProtocolError(Reason.BAD_MAC, f"signature does not match (key id {envelope.auth.key_id!r})")
+        header = decode_header(header_bytes)
+        body = decode_body(body_bytes, self.expected)
+        age_s = self.clock() - header.time_s
+        if abs(age_s) > self.window_s:
+            raise ProtocolError(
+                Reason.STALE,
+                f"header time is {age_s:+.3f} s from now (window +-{self.window_s} s), from {header.sender}",
+            )
+        self._accept_sequence(header)
+        return Message(key_expr, header, body, envelope.auth.key_id)
+
+    def _accept_sequence(self, header: Header) -> None:
+        with self._lock:
+            state = self._senders.get(header.sender)
+            if state is None:
+                retired: deque[int] = deque(maxlen=_RETIRED_EPOCHS_KEPT)
+                self._senders[header.sender] = _SenderState(header.epoch, header.seq, retired)
+                return
+            if header.epoch == state.epoch:
+                if header.seq <= state.last_seq:
+                    raise ProtocolError(
+                        Reason.REPLAYED, f"seq {header.seq} from {header.sender} is not above {state.last_seq}"
+                    )
+                state.last_seq = header.seq
+                return
+            if header.epoch in state.retired:
+                raise ProtocolError(Reason.OLD_EPOCH, f"epoch {header.epoch} of {header.sender} was superseded")
+            state.retired.append(state.epoch)
+            state.epoch, state.last_seq = header.epoch, header.seq
