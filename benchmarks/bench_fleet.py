@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import write_results
-from coordinator.cli.fleet import CoordinatorClient
+from coordinator.client import CoordinatorClient
 from coordinator.model.robot import load_robot
 from coordinator.motion.path_runner import MotionConfig
 from coordinator.service.clocks import request_clock_sample

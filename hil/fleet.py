@@ -53,7 +53,7 @@ from hil.links.link_proxy import RemoteLink
 from hil.orphan_guard import guarded_popen
 
 if TYPE_CHECKING:
-    from coordinator.cli.fleet import CoordinatorClient
+    from coordinator.client import CoordinatorClient
 
 _GRACE_S = 5.0
 TPDO_SILENCE_S = 0.5
@@ -183,7 +183,7 @@ class HilFleet:
         buses = json.loads(_read_line(world, timeout_s))["buses"]
         self.endpoint = free_tcp_endpoint()
         coordinator = self._spawn("coordinator", [
-            sys.executable, "-m", "coordinator.service.coordinator", "--site", str(self.site_path.resolve()),
+            sys.executable, "-m", "coordinator.service", "--site", str(self.site_path.resolve()),
             "--robot", str(self.robot_path.resolve()), "--keys", str(self.key_path),
             "--listen", self.endpoint, "--audit-log", str(self.workdir / "audit.jsonl"),
             "--state-dir", str(self.workdir / "coordinator-state"),
@@ -208,7 +208,7 @@ class HilFleet:
             proxy = RemoteLink(truck, endpoints[truck], lambda request: self._request("links", request))
             self.proxies[truck] = proxy
             agent = self._spawn(f"agent-{truck}", [
-                sys.executable, "-m", "firmware_host.agent", "--config", str(path), "--connect", proxy.endpoint,
+                sys.executable, "-m", "firmware_host.service", "--config", str(path), "--connect", proxy.endpoint,
                 "--site", site_name, "--keys", str(self.key_path), "--report-period", "5",
                 "--clock-offset", str(self.clock_offsets_s.get(truck, 0.0)),
                 "--clock-drift-ppm", str(self.clock_drifts_ppm.get(truck, 0.0)),

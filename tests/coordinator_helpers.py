@@ -52,7 +52,7 @@ def wait_for(condition: Callable[[], object], timeout_s: float, what: str, perio
 
 
 class ServiceProcess:
-    """``python -m coordinator.service.coordinator`` in a subprocess; ``stop()``: SIGTERM, then the exit code."""
+    """``python -m coordinator.service`` in a subprocess; ``stop()``: SIGTERM, then the exit code."""
 
     def __init__(self, endpoint: str, keys: Path, state_dir: Path, *, robot: Path = ROBOT_FILE,
                  site: Path = SITE_FILE, audit_log: Path | None = None, max_clock_uncertainty_ms: float = 10.0,
@@ -60,7 +60,7 @@ class ServiceProcess:
         self.endpoint = endpoint
         self.keys = keys  # the site key file (it also signs operator requests)
         self.audit_log = audit_log or state_dir / "audit.jsonl"
-        command = [sys.executable, "-m", "coordinator.service.coordinator", "--site", str(site), "--robot", str(robot),
+        command = [sys.executable, "-m", "coordinator.service", "--site", str(site), "--robot", str(robot),
                    "--keys", str(keys), "--listen", endpoint, "--state-dir", str(state_dir),
                    "--audit-log", str(self.audit_log), "--log-level", "warning",
                    # A loaded 2-core machine: the clock-sync bound is ~1 ms, with spikes of several ms under load.

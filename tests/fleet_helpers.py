@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.cli.fleet import CoordinatorClient
+from coordinator.client import CoordinatorClient
 from coordinator.model.robot import Robot, load_robot
 from coordinator.zenoh_session import open_session
 from firmware_host import wire as p

@@ -29,8 +29,8 @@ from fleet_helpers import EXAMPLES, ROBOT_FILE, SITE_FILE, TRUCK_FILES, FleetRun
 
 from coordinator.calibration.guided import LengthReadingRefused, calibrated_robot_path, pair_lengths, read_pair_lengths
 from coordinator.calibration.measurements import load_measurements
-from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run as run_rdcr
+from coordinator.client import CoordinatorClient
 from coordinator.model.robot import load_robot, save_robot
 from firmware_host import wire as p
 from firmware_host.wire.key_file import load_keyring

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from fleet_helpers import CLOCK_BOUND_MS, ROBOT_FILE, SITE_FILE, START_M, TRUCK_FILES
 
-from coordinator.cli.fleet import CoordinatorClient
+from coordinator.client import CoordinatorClient
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import load_robot
 from firmware_host.wire.key_file import load_keyring

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer, wait_for
 
-from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
+from coordinator.client import CoordinatorClient
 from coordinator.model.robot import load_robot
 from coordinator.motion.path_runner import MotionConfig
 from coordinator.service.audit import read_audit_log

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, wait_for
 
-from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
+from coordinator.client import CoordinatorClient
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import load_robot
 from firmware_host import wire as p

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, ServiceProcess
 
-from coordinator.cli.fleet import CoordinatorClient
+from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError
 from coordinator.model.robot import load_robot, save_robot
 from coordinator.service.audit import read_audit_log
-from coordinator.service.coordinator import main
+from coordinator.service.main import main
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file, load_keyring

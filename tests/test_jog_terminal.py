@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer, wait_for
 
-from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.jog import REQUEST_S, decode_keys
+from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError
 from coordinator.model.kinematics import cable_rates
 from coordinator.model.robot import load_robot

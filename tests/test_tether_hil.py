@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 import tomli_w
 
-from coordinator.cli.fleet import CoordinatorClient
 from coordinator.cli.main import run
+from coordinator.client import CoordinatorClient
 from coordinator.model.robot import GRAVITY_MPS2, load_robot
 from coordinator.model.statics import cable_tensions
 from firmware_host import wire as p

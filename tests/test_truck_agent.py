@@ -15,9 +15,10 @@ import can
 import pytest
 from truck_helpers import ROOT, CosineMove, WorldProcess, hil_truck, make_config, wait_for, write_truck_file
 
-from firmware_host.agent import EXIT_BUS_LOST, TruckAgent
+from firmware_host.agent import TruckAgent
 from firmware_host.can import cia402 as od
 from firmware_host.control.executor import MotionRefused
+from firmware_host.service import EXIT_BUS_LOST
 from hil.world import World
 
 
@@ -217,7 +218,7 @@ def test_sigterm_after_the_bus_is_gone_exits_at_once_with_one_clear_error(tmp_pa
         channel = world.buses["t1"]["channel"]
         truck_file = write_truck_file(tmp_path, "slcan", channel, "agent.toml")
         with out_path.open("w") as out, err_path.open("w") as err:  # files: a full pipe would stall the agent
-            agent = subprocess.Popen([sys.executable, "-m", "firmware_host.agent", "--config", str(truck_file),
+            agent = subprocess.Popen([sys.executable, "-m", "firmware_host.service", "--config", str(truck_file),
                                       "--report-period", "0.1"], cwd=ROOT, stdout=out, stderr=err,
                                      env={**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
                                           "WATCHDOG_USEC": "400000"})

@@ -11,7 +11,7 @@ import pytest
 from truck_helpers import write_truck_file
 
 from coordinator.cli.main import run
-from firmware_host.agent import main as agent_main
+from firmware_host.service import main as agent_main
 
 _names = itertools.count()
 

@@ -72,7 +72,7 @@ def test_homing_survives_an_agent_restart_over_slcan(tmp_path: Path, world: Worl
 @pytest.mark.timeout(60)
 def test_killed_agent_process_leaves_a_braked_drive(tmp_path: Path, world: WorldProcess) -> None:
     path = _agent_file(tmp_path, world)
-    agent = subprocess.Popen([sys.executable, "-c", "from firmware_host.agent import main; main()",
+    agent = subprocess.Popen([sys.executable, "-c", "from firmware_host.service import main; main()",
                               "--config", str(path)], cwd=ROOT, stdout=subprocess.PIPE,
                              stderr=subprocess.DEVNULL, text=True)
     try:

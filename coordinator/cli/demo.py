@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from coordinator.cli.fleet import CoordinatorClient, format_status, lawnmower
+from coordinator.cli.fleet import format_status, lawnmower
 from coordinator.cli.main import CommandResult, finite_float
+from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError, Refusal
 from coordinator.model.robot import load_robot
 from coordinator.model.site import load_site

@@ -24,10 +24,7 @@ stopped or failed), 4 no coordinator answered.
 from __future__ import annotations
 
 import argparse
-import getpass
 import os
-import re
-import socket
 import sys
 import time
 from pathlib import Path
@@ -38,101 +35,19 @@ import numpy as np
 
 from coordinator.cli.jog import add_hold_flags, hold_jog
 from coordinator.cli.main import CommandResult, finite_float
-from coordinator.errors import InputError, RdcrError
+from coordinator.client import (
+    DEFAULT_CONNECT,
+    DEFAULT_KEYS,
+    DEFAULT_TIMEOUT_S,
+    CoordinatorClient,
+    CoordinatorRefused,
+)
+from coordinator.errors import InputError
 from firmware_host import wire as p
 from firmware_host.wire.key_file import KeyFileError, Keyring, load_keyring
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-DEFAULT_KEYS = Path("/etc/rdcr/site-keys.toml")
-DEFAULT_TIMEOUT_S = 5.0
 _WAIT_POLL_S = 0.2
 _ACTIVE_MOVE_STATES = ("running", "stopping")
-
-
-class NoCoordinator(RdcrError):
-    """No coordinator answered at the endpoint within the timeout (exit 4)."""
-
-    exit_code = 4
-    code = "no_coordinator"
-
-
-class CoordinatorRefused(RdcrError):
-    """The coordinator answered with an error reply: exit 2 for invalid input, 3 otherwise."""
-
-    def __init__(self, reply: p.OperatorReply) -> None:
-        super().__init__(reply.message or reply.code)
-        self.code = reply.code
-        self.exit_code = 2 if reply.code == "invalid_input" else 3
-
-
-def requester_name() -> str:
-    """This operator's name in request headers (the audit log's requester): ``USER.HOST``."""
-    try:
-        user = getpass.getuser()
-    except (KeyError, OSError):
-        user = "unknown"
-    name = re.sub(r"[^A-Za-z0-9_.-]", "_", f"{user}.{socket.gethostname()}")
-    return ("op-" + name if not name[0].isalnum() else name)[:64]
-
-
-class CoordinatorClient:
-    """One Zenoh session to the coordinator of ``site``: ``request(body) -> OperatorReply``."""
-
-    def __init__(self, connect: str, site: str, *, timeout_s: float = DEFAULT_TIMEOUT_S,
-                 sender: str | None = None, keyring: Keyring | None = None) -> None:
-        """``keyring``: the site keys that sign the requests that act (without it only status, stop and
-        e-stop can be sent)."""
-        from coordinator.zenoh_session import open_session  # Zenoh only for the commands that need it
-
-        self.connect = connect
-        self.site = p.check_name(site, "site")
-        self.timeout_s = timeout_s
-        self.outbox = p.Outbox(sender or requester_name(), keyring=keyring)
-        self.session = open_session(connect=[connect])
-        self._available = False
-
-    def close(self) -> None:
-        """Close the session."""
-        self.session.close()
-
-    def __enter__(self) -> CoordinatorClient:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def wait_available(self) -> None:
-        """Wait for the coordinator's liveliness token; NoCoordinator after the timeout."""
-        if self._available:
-            return
-        deadline = time.monotonic() + self.timeout_s
-        key = p.coordinator_presence_key(self.site)
-        while time.monotonic() < deadline:
-            replies = self.session.liveliness().get(key, timeout=min(0.5, self.timeout_s))
-            if any(reply.ok is not None for reply in replies):
-                self._available = True
-                return
-            time.sleep(0.05)
-        raise NoCoordinator(f"no coordinator of site {self.site!r} answered at {self.connect} within "
-                            f"{self.timeout_s:g} s (is rdcr-coordinator running and listening there?)")
-
-    def request(self, body: msgspec.Struct) -> p.OperatorReply:
-        """Send one request and return the coordinator's reply (NoCoordinator if none comes; InputError for
-        a request that must be signed when this client has no keys)."""
-        if body.signed and self.outbox.keyring is None:
-            raise InputError(f"{type(body).__name__} must be signed with the site key: give --keys FILE or set "
-                             f"RDCR_KEYS (default {DEFAULT_KEYS}, not readable here)")
-        self.wait_available()
-        key = p.coordinator_request_key(self.site)
-        for reply in self.session.get(key, payload=self.outbox.pack(key, body), timeout=self.timeout_s):
-            if reply.ok is None:
-                raise NoCoordinator(f"coordinator error reply: {reply.err.payload.to_string()}")
-            try:
-                return p.unpack(reply.ok.payload, key, p.OperatorReply).body
-            except p.ProtocolError as error:
-                raise NoCoordinator(f"unreadable reply from the coordinator: {error}") from None
-        raise NoCoordinator(f"the coordinator of site {self.site!r} at {self.connect} did not answer within "
-                            f"{self.timeout_s:g} s")
 
 
 # ------------------------------------------------------------------------------------ arguments

@@ -56,7 +56,6 @@ from coordinator.calibration.workflow import (
 )
 from coordinator.cli.calibrate import _stamp, _write_reports
 from coordinator.cli.fleet import (
-    CoordinatorClient,
     checked,
     client_from_args,
     connection_flags,
@@ -64,6 +63,7 @@ from coordinator.cli.fleet import (
     wait_for_move,
 )
 from coordinator.cli.main import CommandResult, finite_float
+from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.model.robot import Robot, load_robot, save_robot
 from firmware_host import wire as p

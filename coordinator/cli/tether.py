@@ -17,8 +17,9 @@ import sys
 import time
 from typing import Any
 
-from coordinator.cli.fleet import CoordinatorClient, checked, client_from_args, connection_flags, request_body
+from coordinator.cli.fleet import checked, client_from_args, connection_flags, request_body
 from coordinator.cli.main import CommandResult, finite_float
+from coordinator.client import CoordinatorClient
 from firmware_host import wire as p
 
 _WAIT_POLL_S = 0.2

@@ -21,19 +21,13 @@ in (the end-effector stops on its path), then the service exits 0. docs/coordina
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import datetime
-import json
 import logging
-import os
 import queue
-import sys
 import threading
 import time
 import tomllib
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -43,93 +37,27 @@ import zenoh
 
 from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.model.kinematics import cable_rates
-from coordinator.model.robot import Robot, load_robot, parse_robot
-from coordinator.model.site import Site, load_site
-from coordinator.motion.path_runner import JogLeases, MotionConfig, Move, MoveRunner
-from coordinator.motion.planner import MotionLimits, PathRefusal, PlannerConfig, plan_path
+from coordinator.model.robot import Robot, parse_robot
+from coordinator.model.site import Site
+from coordinator.motion.path_runner import JogLeases, Move, MoveRunner
+from coordinator.motion.planner import MotionLimits, PathRefusal, plan_path
 from coordinator.service.audit import AuditLog
-from coordinator.service.estimator import Estimator, EstimatorConfig, PairReading
-from coordinator.service.fleet_link import FleetConfig, FleetLink
+from coordinator.service.config import ServiceConfig, default_state_dir
+from coordinator.service.estimator import Estimator, PairReading
+from coordinator.service.estop_latch import EStopLatch
+from coordinator.service.fleet_link import FleetLink
 from coordinator.service.installed_model import InstalledModelStore
-from coordinator.service.tether import TetherConfig, TetherControl
-from coordinator.zenoh_session import open_session
+from coordinator.service.tether import TetherControl
 from firmware_host import wire as p
-from firmware_host.runtime.scheduling import enter_realtime_process
-from firmware_host.runtime.sdnotify import ServiceNotifier
-from firmware_host.runtime.stop_signals import StopSignals
-from firmware_host.wire.key_file import KeyFileError, Keyring, load_keyring
+from firmware_host.wire.key_file import Keyring
 from firmware_host.wire.transport import undeclare_all
 
 log = logging.getLogger(__name__)
-
-# Python hands the GIL over every 5 ms by default: an e-stop (answered on a Zenoh callback thread) would
-# wait that long per hand-off behind the supervisor, the estimator and the telemetry callbacks.
-GIL_SWITCH_S = 0.0005
 
 REPLY_SENDER = "coordinator"
 # A Cartesian jog must stay inside the workspace this long past its lease (the winches' stopping time).
 CARTESIAN_JOG_LOOKAHEAD_S = 0.5
 _MAX_QUEUED_REQUESTS = 64
-
-
-@dataclass(frozen=True)
-class ServiceConfig:
-    """Everything tunable of the coordinator service (SI units, coordinator clock)."""
-
-    max_clock_uncertainty_s: float = 1e-3  # to start a move
-    # While a move runs its chunks are already mapped; a worse estimate only skews where each truck's ramp
-    # starts (path speed x the error), so a running move stops only beyond this many times the bound.
-    running_uncertainty_factor: float = 5.0
-    max_start_speed_mps: float = 0.02  # a move starts only from (near) rest
-    supervise_period_s: float = 0.02
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
-    motion: MotionConfig = field(default_factory=MotionConfig)
-    fleet: FleetConfig = field(default_factory=FleetConfig)
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
-    tether: TetherConfig = field(default_factory=TetherConfig)
-
-    def __post_init__(self) -> None:
-        if not (0 < self.max_clock_uncertainty_s < 1.0 and self.running_uncertainty_factor >= 1):  # NaN fails too
-            raise InputError(f"clock uncertainty bound {self.max_clock_uncertainty_s * 1e3} ms must be within "
-                             f"0..1000 ms, and its running factor {self.running_uncertainty_factor} >= 1")
-
-
-def _default_state_dir() -> Path:
-    """systemd's StateDirectory (``$STATE_DIRECTORY``) when run as a unit, else ``$XDG_STATE_HOME/rdcr``."""
-    if os.environ.get("STATE_DIRECTORY"):
-        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
-    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
-    return Path(base) / "rdcr"
-
-
-class EStopLatch:
-    """The coordinator's e-stop latch, persisted (atomically) so that a restart stays latched."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.latched, self.reason = False, ""
-        self._lock = threading.Lock()
-        try:
-            data = json.loads(path.read_text())
-            self.latched, self.reason = bool(data["latched"]), str(data.get("reason", ""))
-        except FileNotFoundError:
-            pass
-        except (OSError, ValueError, KeyError, TypeError) as error:
-            # An unreadable latch file fails safe: latched.
-            self.latched, self.reason = True, f"e-stop state file {path} unreadable ({error}); reset to clear"
-
-    def set(self, latched: bool, reason: str = "") -> None:
-        """Latch or clear (in memory at once), then persist; OSError if the file cannot be written."""
-        with self._lock:
-            self.latched, self.reason = latched, reason
-            data = {"latched": latched, "reason": reason,
-                    "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
-            temporary = self.path.with_suffix(".tmp")
-            with open(temporary, "w", encoding="utf-8") as file:
-                json.dump(data, file)
-                file.flush()
-                os.fsync(file.fileno())
-            os.replace(temporary, self.path)
 
 
 class Coordinator:
@@ -167,7 +95,7 @@ class Coordinator:
         if tether_agent is not None and tether_agent in site.truck_names:
             raise InputError(f"tether agent {tether_agent!r} is a truck of the site file {site.source}; "
                              "the end-effector's agent needs a name of its own")
-        self.state_dir = Path(state_dir) if state_dir is not None else _default_state_dir()
+        self.state_dir = Path(state_dir) if state_dir is not None else default_state_dir()
         try:
             self.state_dir.mkdir(parents=True, exist_ok=True)
         except OSError as error:
@@ -736,81 +664,3 @@ def _requester(payload: Any) -> str:
         return msgspec.msgpack.decode(bytes(envelope.header), type=p.Header).sender
     except (msgspec.DecodeError, msgspec.ValidationError, TypeError, ValueError):
         return "?"
-
-
-# ------------------------------------------------------------------------------------ entry point
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The ``rdcr-coordinator`` command line."""
-    parser = argparse.ArgumentParser(prog="rdcr-coordinator", description="RDCR coordinator service")
-    parser.add_argument("--site", required=True, help="site file (TOML)")
-    parser.add_argument("--robot", required=True, help="robot file (TOML)")
-    parser.add_argument("--keys", required=True, help="site key file (TOML, mode 0600)")
-    parser.add_argument("--listen", action="append", default=[], help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447")
-    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
-    parser.add_argument("--audit-log", help="audit log file (JSON lines; default STATE_DIR/audit.jsonl)")
-    parser.add_argument("--state-dir", help=f"state directory (default {_default_state_dir()})")
-    parser.add_argument("--max-clock-uncertainty-ms", type=float, default=ServiceConfig.max_clock_uncertainty_s * 1e3,
-                        help="clock-sync bound to start a move (default %(default)s ms)")
-    parser.add_argument("--max-speed-mps", type=float, default=MotionLimits.speed_mps,
-                        help="end-effector speed limit of every move (default %(default)s m/s)")
-    parser.add_argument("--tether-agent", help="the end-effector's tether agent (its truck_id; docs/tether.md)")
-    parser.add_argument("--realtime-priority", type=int, choices=range(1, 100), metavar="1-99",
-                        help="SCHED_FIFO priority of every thread (needs CAP_SYS_NICE; best effort): a loaded "
-                             "computer then delays no e-stop (default: normal scheduling)")
-    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
-    return parser
-
-
-def main(argv: list[str] | None = None) -> None:
-    """Run the service until SIGTERM/SIGINT; exit 0 after stopping motion, 2 on bad input."""
-    args = build_parser().parse_args(argv)
-    sys.setswitchinterval(GIL_SWITCH_S)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    stop = StopSignals()
-    try:
-        site, robot = load_site(args.site), load_robot(args.robot)
-        installed = InstalledModelStore(Path(args.state_dir) if args.state_dir else _default_state_dir(),
-                                        Path(args.robot))
-        robot, why = installed.resolve(robot)
-        if why:
-            log.warning("%s", why)
-        keyring = load_keyring(args.keys)
-        if args.realtime_priority:  # before Zenoh starts its threads: they inherit it
-            enter_realtime_process(args.realtime_priority)
-        session = open_session(listen=args.listen, connect=args.connect)
-    except (RdcrError, KeyFileError) as error:
-        print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
-        stop.close()
-        sys.exit(2)
-    try:
-        config = ServiceConfig(max_clock_uncertainty_s=args.max_clock_uncertainty_ms * 1e-3,
-                               planner=PlannerConfig(limits=MotionLimits(speed_mps=args.max_speed_mps)))
-        coordinator = Coordinator(session, site, robot, keyring, audit_log=args.audit_log,
-                                  state_dir=installed.state_dir, config=config, tether_agent=args.tether_agent,
-                                  installed=installed)
-        coordinator.start()
-    except RdcrError as error:
-        print(f"rdcr-coordinator: error: {error}", file=sys.stderr)
-        session.close()
-        stop.close()
-        sys.exit(2)
-    where = f"{', '.join(args.listen + args.connect)} (site {site.name})"
-    notifier = ServiceNotifier()  # systemd Type=notify: READY, watchdog pings while healthy, STOPPING
-    notifier.ready(f"serving {where}")
-    notifier.start_watchdog(coordinator.healthy)
-    print(f"rdcr-coordinator: ready on {where}", flush=True)
-    while not stop.wait(0.5):
-        pass
-    log.info("signal received: stopping")
-    notifier.stopping("stopping motion on its path")
-    coordinator.close("coordinator shutting down (signal)")
-    notifier.close()
-    session.close()
-    stop.close()
-    sys.exit(0)
-
-
-if __name__ == "__main__":
-    main()

@@ -1,0 +1,5 @@
+"""``python -m coordinator.service``: the ``rdcr-coordinator`` service."""
+
+from coordinator.service.main import main
+
+main()

@@ -1,0 +1,39 @@
+"""The coordinator's e-stop latch, persisted so that a restart stays latched until a fleet-wide Reset."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import threading
+from pathlib import Path
+
+
+class EStopLatch:
+    """The coordinator's e-stop latch, persisted (atomically) so that a restart stays latched."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.latched, self.reason = False, ""
+        self._lock = threading.Lock()
+        try:
+            data = json.loads(path.read_text())
+            self.latched, self.reason = bool(data["latched"]), str(data.get("reason", ""))
+        except FileNotFoundError:
+            pass
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            # An unreadable latch file fails safe: latched.
+            self.latched, self.reason = True, f"e-stop state file {path} unreadable ({error}); reset to clear"
+
+    def set(self, latched: bool, reason: str = "") -> None:
+        """Latch or clear (in memory at once), then persist; OSError if the file cannot be written."""
+        with self._lock:
+            self.latched, self.reason = latched, reason
+            data = {"latched": latched, "reason": reason,
+                    "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+            temporary = self.path.with_suffix(".tmp")
+            with open(temporary, "w", encoding="utf-8") as file:
+                json.dump(data, file)
+                file.flush()
+                os.fsync(file.fileno())
+            os.replace(temporary, self.path)
