@@ -22,7 +22,7 @@ import numpy as np
 
 from benchmarks.common import Row, best_time_s, format_table, write_results
 from coordinator.model.robot import load_robot
-from coordinator.motion.planner import PlannerConfig, _sample_segments, plan_chunks, plan_move
+from coordinator.motion.planner import PlannerConfig, plan_chunks, plan_move, sample_segments
 from firmware_host.control.trajectory import HermiteTrajectory
 from firmware_host.wire import CommandVerifier, Outbox, truck_key, unpack
 from firmware_host.wire.key_file import Keyring
@@ -50,7 +50,7 @@ def plan_rows(repeats: int) -> tuple[list[Row], dict[str, float]]:
         waypoints = np.vstack([START_M, target])
 
         def ruckig_only(waypoints=waypoints):
-            return _sample_segments(waypoints, 0.0, config.limits, config.step_s)
+            return sample_segments(waypoints, 0.0, config.limits, config.step_s)
 
         planned_s = best_time_s(first_chunk_out, repeats)
         baseline_s = best_time_s(ruckig_only, repeats)

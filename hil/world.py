@@ -5,7 +5,7 @@ truck file (shaft at the homing length, switch at the homing length for switch h
 and returns the ``BusConfig`` its agent must open. Run as a process (``python -m hil.world --config
 T.toml ...``) it hosts every truck on its own slcan pseudo-terminal, prints one JSON line
 ``{"buses": {truck_id: {"interface", "channel"}}}`` and then takes JSON commands on stdin, one per line:
-``{"truck", "winch", "fault", "params"}`` (see ``hil.drives.faults.inject``) or ``{"truck", "winch", "query":
+``{"truck", "winch", "fault", "params"}`` (see ``hil.drives.injection.inject``) or ``{"truck", "winch", "query":
 "drive"}``; each gets one JSON reply line. It exits when stdin closes. Killing an agent leaves its drives
 powered and counting, as on a truck. The emulated drives stand for hardware of their own: a world process
 takes SCHED_FIFO priority (``--realtime-priority``, best effort) so that a loaded machine does not stall them.
@@ -23,7 +23,7 @@ from firmware_host.can import cia402 as od
 from firmware_host.config import BusConfig, TruckConfig, WinchConfig, load_truck_config
 from firmware_host.control.winch import CableModel
 from firmware_host.runtime.scheduling import enter_realtime
-from hil.drives import faults
+from hil.drives import injection
 from hil.drives.drive import DriveHost, EmulatedDrive, MotorParams
 from hil.json_lines import serve_requests
 from hil.links.transport import make_link
@@ -79,9 +79,9 @@ class World:
         return self.hosts[truck_id].drives[config.winches[winch].node_id]
 
     def inject(self, truck_id: str, winch: str, kind: str, **params: Any) -> None:
-        """Apply a named fault (``hil.drives.faults.inject``) to a truck's winch drive."""
+        """Apply a named fault (``hil.drives.injection.inject``) to a truck's winch drive."""
         node_id = self.trucks[truck_id].winches[winch].node_id
-        faults.inject(self.hosts[truck_id], node_id, kind, **params)
+        injection.inject(self.hosts[truck_id], node_id, kind, **params)
 
     def stop(self) -> None:
         for host in self.hosts.values():

@@ -18,7 +18,7 @@ from truck_helpers import wait_for
 from firmware_host.can import cia402 as od
 from firmware_host.can.bus import BusUnavailable, open_bus
 from hil.drives.drive import EDS_PATH, DriveHost, EmulatedDrive, MotorParams
-from hil.drives.faults import inject
+from hil.drives.injection import inject
 from hil.links.slcan_pty import SlcanPtyBus
 from hil.links.transport import make_link
 

@@ -31,7 +31,8 @@ import numpy as np
 import tomli_w
 
 from coordinator.errors import InputError
-from coordinator.model.robot import Robot, _name, _number, _vector, _where
+from coordinator.model import validate
+from coordinator.model.robot import Robot
 
 DEFAULT_LENGTH_SIGMA_M = 1e-3
 DEFAULT_SURVEY_SIGMA_M = 5e-3
@@ -111,11 +112,11 @@ _POINT_FIELDS = {"name", "position_m", "sigma_m", "length_sigma_m", "lengths_m"}
 
 def _sigma_vector(value: Any, source: str, context: str) -> np.ndarray:
     if isinstance(value, list | tuple):
-        sigma = _vector(value, source, context)
+        sigma = validate.vector(value, source, context)
     else:
-        sigma = np.full(3, _number(value, source, context))
+        sigma = np.full(3, validate.number(value, source, context))
     if np.any(sigma <= 0):
-        raise InputError(f"{_where(source, context)}: every sigma must be > 0, got {sigma.tolist()}")
+        raise InputError(f"{validate.where(source, context)}: every sigma must be > 0, got {sigma.tolist()}")
     return sigma
 
 
@@ -123,7 +124,7 @@ def _parse_point(index: int, table: Any, defaults: dict[str, Any], source: str) 
     context = f"point {index + 1}"
     if not isinstance(table, Mapping):
         raise InputError(f"{source}: {context}: expected a [[point]] table")
-    name = _name(table["name"], source, f"{context}.name") if "name" in table else f"p{index + 1}"
+    name = validate.name(table["name"], source, f"{context}.name") if "name" in table else f"p{index + 1}"
     context = f"point {index + 1} ({name})"
     unknown = set(table) - _POINT_FIELDS
     if unknown:
@@ -133,13 +134,13 @@ def _parse_point(index: int, table: Any, defaults: dict[str, Any], source: str) 
         raise InputError(f"{source}: {context}: missing table lengths_m = {{ \"TRUCK/WINCH\" = metres, ... }}")
     lengths = {}
     for key, value in lengths_table.items():
-        lengths[str(key)] = _number(value, source, f"{context}.lengths_m.{key}", positive=True)
-    length_sigma = _number(
+        lengths[str(key)] = validate.number(value, source, f"{context}.lengths_m.{key}", positive=True)
+    length_sigma = validate.number(
         table.get("length_sigma_m", defaults["length_sigma_m"]), source, f"{context}.length_sigma_m", positive=True
     )
     position = sigma = None
     if "position_m" in table:
-        position = _vector(table["position_m"], source, f"{context}.position_m")
+        position = validate.vector(table["position_m"], source, f"{context}.position_m")
         position = position + np.array([0.0, 0.0, defaults["control_point_height_m"]])
         sigma = _sigma_vector(table.get("sigma_m", defaults["survey_sigma_m"]), source, f"{context}.sigma_m")
     elif "sigma_m" in table:
@@ -157,10 +158,11 @@ def parse_measurements(data: Mapping[str, Any], source: str = "<measurements>") 
     if robot_name is not None and (not isinstance(robot_name, str) or not robot_name):
         raise InputError(f"{source}: 'robot' must be the robot's name, got {robot_name!r}")
     defaults = {
-        "length_sigma_m": _number(data.get("length_sigma_m", DEFAULT_LENGTH_SIGMA_M), source, "length_sigma_m",
+        "length_sigma_m": validate.number(data.get("length_sigma_m", DEFAULT_LENGTH_SIGMA_M), source, "length_sigma_m",
                                   positive=True),
         "survey_sigma_m": data.get("survey_sigma_m", DEFAULT_SURVEY_SIGMA_M),
-        "control_point_height_m": _number(data.get("control_point_height_m", 0.0), source, "control_point_height_m"),
+        "control_point_height_m": validate.number(data.get("control_point_height_m", 0.0), source,
+                                                  "control_point_height_m"),
     }
     _sigma_vector(defaults["survey_sigma_m"], source, "survey_sigma_m")
     tables = data.get("point")

@@ -14,8 +14,6 @@ the one coordinator module that imports ``firmware_host.gnss`` (the CLI may impo
 from __future__ import annotations
 
 import argparse
-import datetime as dt
-import json
 import os
 import time
 from pathlib import Path
@@ -40,7 +38,9 @@ from coordinator.calibration.workflow import (
     suggestion_report,
     suggestion_text,
 )
+from coordinator.cli.guided import add_guided_parser
 from coordinator.cli.main import CommandResult, finite_float
+from coordinator.cli.reports import utc_stamp, write_reports
 from coordinator.errors import InputError, Refusal
 from coordinator.model.robot import load_robot, save_robot
 from coordinator.model.site import load_site
@@ -62,15 +62,6 @@ def _check_output(output: str, *inputs: str) -> tuple[Path, Path, Path]:
     return path, reports[0], reports[1]
 
 
-def _write_reports(json_path: Path, text_path: Path, payload: dict[str, Any], text: str) -> None:
-    json_path.write_text(json.dumps(payload, indent=2, allow_nan=False) + "\n")
-    text_path.write_text(text + "\n")
-
-
-def _stamp() -> str:
-    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-
-
 def _ground(args: argparse.Namespace) -> CommandResult:
     robot = load_robot(args.robot)
     measurements = load_measurements(args.measurements)
@@ -86,12 +77,12 @@ def _ground(args: argparse.Namespace) -> CommandResult:
         )
     worst = result.worst
     header = (
-        f"Calibrated by `rdcr calibrate ground` at {_stamp()} from {args.measurements} ({result.method}, "
+        f"Calibrated by `rdcr calibrate ground` at {utc_stamp()} from {args.measurements} ({result.method}, "
         f"{len(result.points)} points)\nworst pole-top uncertainty {worst.sigma_3d_m * 1e3:.1f} mm (1 sigma, "
         f"{worst.key}); report: {json_path.name}"
     )
     save_robot(result.robot, output, header=header)
-    _write_reports(json_path, text_path, payload, text)
+    write_reports(json_path, text_path, payload, text)
     payload["output"] = str(output)
     payload["report_files"] = [str(json_path), str(text_path)]
     return CommandResult(payload, f"{text}\nwrote {output} and {json_path.name}, {text_path.name}",
@@ -181,9 +172,9 @@ def _gps(args: argparse.Namespace) -> CommandResult:
     text = "\n".join(texts) + f"\n  source: {source}"
     if reader.get("missing"):
         text += f"\n  no fix from: {', '.join(reader['missing'])} (their pulleys are unchanged)"
-    header = f"Calibrated by `rdcr calibrate gps` at {_stamp()}: {', '.join(fixes)} from {source}"
+    header = f"Calibrated by `rdcr calibrate gps` at {utc_stamp()}: {', '.join(fixes)} from {source}"
     save_robot(robot, output, header=header)
-    _write_reports(json_path, text_path, payload, text)
+    write_reports(json_path, text_path, payload, text)
     payload["output"] = str(output)
     return CommandResult(payload, f"{text}\nwrote {output}", files=[str(output), str(json_path), str(text_path)])
 
@@ -317,8 +308,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     align.add_argument("--at", type=finite_float, nargs=3, metavar=("X", "Y", "Z"),
                        help="where to quote the platform rotation (default: centre, 3 m up)")
     align.set_defaults(handler=_align)
-
-    from coordinator.cli.guided import add_guided_parser  # it imports this module's report writers
 
     add_guided_parser(commands)
 

@@ -54,7 +54,6 @@ from coordinator.calibration.workflow import (
     ground_report_text,
     suggest_ground_points,
 )
-from coordinator.cli.calibrate import _stamp, _write_reports
 from coordinator.cli.fleet import (
     checked,
     client_from_args,
@@ -63,6 +62,7 @@ from coordinator.cli.fleet import (
     wait_for_move,
 )
 from coordinator.cli.main import CommandResult, finite_float
+from coordinator.cli.reports import utc_stamp, write_reports
 from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError, RdcrError, Refusal
 from coordinator.model.robot import Robot, load_robot, save_robot
@@ -374,11 +374,11 @@ class GuidedCalibration:
             self.crew.say("nothing written; give another -o next time")
             return None
         worst = result.worst
-        header = (f"Calibrated by `rdcr calibrate guided` at {_stamp()} from {self.measurements_path.name} "
+        header = (f"Calibrated by `rdcr calibrate guided` at {utc_stamp()} from {self.measurements_path.name} "
                   f"({result.method}, {len(result.points)} points)\nworst pole-top uncertainty "
                   f"{worst.sigma_3d_m * 1e3:.1f} mm (1 sigma, {worst.key}); report: {reports[0].name}")
         save_robot(result.robot, path, overwrite=True, header=header)
-        _write_reports(reports[0], reports[1], ground_report(result), ground_report_text(result))
+        write_reports(reports[0], reports[1], ground_report(result), ground_report_text(result))
         self.written = (path, result.robot.model_hash())
         self.crew.say(f"wrote {path} and {reports[0].name}, {reports[1].name}")
         return path

@@ -29,7 +29,7 @@ from coordinator.errors import InputError
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import Pair, Robot, parse_robot, robot_to_dict
 from coordinator.model.site import distance_to_polygon_m, polygon_area_m2, polygon_contains, validate_polygon
-from coordinator.model.statics import Wrench, _redundant_distribution, cable_tensions
+from coordinator.model.statics import Wrench, cable_tensions, redundant_distribution
 from coordinator.model.workspace import Condition, equilibrium_condition, wrench_condition
 
 # Lengths enter the margin per this many metres (tensions per the platform's weight).
@@ -387,7 +387,7 @@ def placement_tensions_n(robot: Robot, points_m: np.ndarray, wrench: Wrench | No
     if robot.pair_count == 3:
         return cable_tensions(robot, points, wrench, bounds_n).tension_n
     lower, upper = np.repeat(bounds_n[:, 0], 2), np.repeat(bounds_n[:, 1], 2)
-    tensions, fits, feasible, matrix = _redundant_distribution(robot, points, wrench or Wrench(), bounds_n)
+    tensions, fits, feasible, matrix = redundant_distribution(robot, points, wrench or Wrench(), bounds_n)
     todo = np.flatnonzero(feasible & ~fits)
     for start in range(0, len(todo), _VERTEX_BLOCK_POSES):
         block = todo[start : start + _VERTEX_BLOCK_POSES]

@@ -22,6 +22,7 @@ import numpy as np
 import tomli_w
 
 from coordinator.errors import InputError
+from coordinator.model import validate
 
 GRAVITY_MPS2 = 9.80665
 DEFAULT_PARALLEL_TOLERANCE_M = 1e-3
@@ -158,53 +159,6 @@ class Robot:
 # ----------------------------------------------------------------------------------------- parsing
 
 
-def _where(source: str, context: str) -> str:
-    return f"{source}: {context}" if context else source
-
-
-def _require(table: Mapping[str, Any], key: str, source: str, context: str) -> Any:
-    if key not in table:
-        raise InputError(f"{_where(source, context)}: missing field '{key}'")
-    return table[key]
-
-
-def _number(value: Any, source: str, context: str, *, positive: bool = False, minimum: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InputError(f"{_where(source, context)}: expected a number, got {value!r}")
-    number = float(value)
-    if not math.isfinite(number):
-        raise InputError(f"{_where(source, context)}: not a finite number ({value!r})")
-    if positive and number <= 0:
-        raise InputError(f"{_where(source, context)}: must be > 0, got {number}")
-    if minimum is not None and number < minimum:
-        raise InputError(f"{_where(source, context)}: must be >= {minimum}, got {number}")
-    return number
-
-
-def _vector(value: Any, source: str, context: str) -> np.ndarray:
-    if not isinstance(value, list | tuple) or len(value) != 3:
-        raise InputError(f"{_where(source, context)}: expected [x, y, z], got {value!r}")
-    return np.array([_number(v, source, f"{context}[{k}]") for k, v in enumerate(value)])
-
-
-def _vector_pair(value: Any, source: str, context: str) -> np.ndarray:
-    if not isinstance(value, list | tuple) or len(value) != 2:
-        raise InputError(f"{_where(source, context)}: expected two points [[x, y, z], [x, y, z]], got {value!r}")
-    return np.array([_vector(v, source, f"{context}[{k}]") for k, v in enumerate(value)])
-
-
-def _name(value: Any, source: str, context: str) -> str:
-    if not isinstance(value, str) or not value or "/" in value or value.strip() != value:
-        raise InputError(f"{_where(source, context)}: expected a non-empty name without '/' or spaces, got {value!r}")
-    return value
-
-
-def _optional_number(table: Mapping[str, Any], key: str, source: str, context: str, **kw: Any) -> float | None:
-    if key not in table:
-        return None
-    return _number(table[key], source, f"{context}.{key}", **kw)
-
-
 _POLE_FIELDS = {
     "base_m",
     "base_sigma_m",
@@ -226,19 +180,19 @@ _POLE_SIGMAS = {
 
 def _parse_pole(table: Any, source: str, context: str) -> PolePrior:
     if not isinstance(table, Mapping):
-        raise InputError(f"{_where(source, context)}: expected a table")
+        raise InputError(f"{validate.where(source, context)}: expected a table")
     unknown = set(table) - _POLE_FIELDS
     if unknown:
-        raise InputError(f"{_where(source, context)}: unknown field(s) {sorted(unknown)}")
-    base = _vector(table["base_m"], source, f"{context}.base_m") if "base_m" in table else None
+        raise InputError(f"{validate.where(source, context)}: unknown field(s) {sorted(unknown)}")
+    base = validate.vector(table["base_m"], source, f"{context}.base_m") if "base_m" in table else None
     values: dict[str, Any] = {"base_m": None if base is None else tuple(float(v) for v in base)}
     for key in _POLE_FIELDS - {"base_m"}:
-        values[key] = _optional_number(table, key, source, context, positive=key.endswith("sigma_m") or
+        values[key] = validate.optional_number(table, key, source, context, positive=key.endswith("sigma_m") or
                                        key.endswith("sigma_deg") or key == "crossbar_length_m")
     for value_key, sigma_key in _POLE_SIGMAS.items():
         if (values[value_key] is None) != (values[sigma_key] is None):
             given, missing = (value_key, sigma_key) if values[sigma_key] is None else (sigma_key, value_key)
-            raise InputError(f"{_where(source, context)}: '{given}' is given without '{missing}'")
+            raise InputError(f"{validate.where(source, context)}: '{given}' is given without '{missing}'")
     if values["heading_deg"] is not None:
         values["heading_deg"] %= 360.0
     return PolePrior(**values)
@@ -260,40 +214,42 @@ _PAIR_FIELDS = {
 def _parse_pair(index: int, table: Any, source: str, tolerance_m: float) -> Pair:
     context = f"pair {index + 1}"
     if not isinstance(table, Mapping):
-        raise InputError(f"{_where(source, context)}: expected a [[pair]] table")
-    truck = _name(_require(table, "truck", source, context), source, f"{context}.truck")
-    winch = _name(_require(table, "winch", source, context), source, f"{context}.winch")
+        raise InputError(f"{validate.where(source, context)}: expected a [[pair]] table")
+    truck = validate.name(validate.require(table, "truck", source, context), source, f"{context}.truck")
+    winch = validate.name(validate.require(table, "winch", source, context), source, f"{context}.winch")
     context = f"pair {index + 1} ({truck}/{winch})"
     unknown = set(table) - _PAIR_FIELDS
     if unknown:
-        raise InputError(f"{_where(source, context)}: unknown field(s) {sorted(unknown)}")
-    pulleys = _vector_pair(_require(table, "pulleys_m", source, context), source, f"{context}.pulleys_m")
-    attachments = _vector_pair(
-        _require(table, "attachments_m", source, context), source, f"{context}.attachments_m"
+        raise InputError(f"{validate.where(source, context)}: unknown field(s) {sorted(unknown)}")
+    pulleys = validate.vector_pair(validate.require(table, "pulleys_m", source, context), source,
+                                   f"{context}.pulleys_m")
+    attachments = validate.vector_pair(
+        validate.require(table, "attachments_m", source, context), source, f"{context}.attachments_m"
     )
     spacing_m = float(np.linalg.norm(attachments[0] - attachments[1]))
     if spacing_m < 1e-3:
         raise InputError(
-            f"{_where(source, context)}: the two attachments coincide; a pair needs spaced cables to hold moments"
+            f"{validate.where(source, context)}: the two attachments coincide; a pair needs spaced cables to hold "
+            "moments"
         )
     mismatch_m = float(np.linalg.norm((pulleys[1] - pulleys[0]) - (attachments[1] - attachments[0])))
     if mismatch_m > tolerance_m:
         raise InputError(
-            f"{_where(source, context)}: not a parallelogram: the pulley vector differs from the attachment "
+            f"{validate.where(source, context)}: not a parallelogram: the pulley vector differs from the attachment "
             f"vector by {mismatch_m * 1e3:.1f} mm (tolerance {tolerance_m * 1e3:.1f} mm); "
             "the platform would rotate"
         )
-    min_length = _optional_number(table, "min_length_m", source, context, minimum=0.0)
-    max_length = _optional_number(table, "max_length_m", source, context, positive=True)
+    min_length = validate.optional_number(table, "min_length_m", source, context, minimum=0.0)
+    max_length = validate.optional_number(table, "max_length_m", source, context, positive=True)
     if min_length is not None and max_length is not None and min_length >= max_length:
         raise InputError(
-            f"{_where(source, context)}: min_length_m ({min_length}) must be < max_length_m ({max_length})"
+            f"{validate.where(source, context)}: min_length_m ({min_length}) must be < max_length_m ({max_length})"
         )
-    min_tension = _optional_number(table, "min_tension_n", source, context, minimum=0.0)
-    max_tension = _optional_number(table, "max_tension_n", source, context, positive=True)
+    min_tension = validate.optional_number(table, "min_tension_n", source, context, minimum=0.0)
+    max_tension = validate.optional_number(table, "max_tension_n", source, context, positive=True)
     if min_tension is not None and max_tension is not None and min_tension >= max_tension:
         raise InputError(
-            f"{_where(source, context)}: min_tension_n ({min_tension}) must be < max_tension_n ({max_tension})"
+            f"{validate.where(source, context)}: min_tension_n ({min_tension}) must be < max_tension_n ({max_tension})"
         )
     pole = _parse_pole(table["pole"], source, f"{context}.pole") if "pole" in table else None
     return Pair(truck, winch, pulleys, attachments, min_length, max_length, min_tension, max_tension, pole)
@@ -327,21 +283,22 @@ def parse_robot(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
     unknown = set(data) - {"name", "platform", "pair", "parallel_tolerance_m"}
     if unknown:
         raise InputError(f"{source}: unknown top-level field(s) {sorted(unknown)}")
-    name = _require(data, "name", source, "")
+    name = validate.require(data, "name", source, "")
     if not isinstance(name, str) or not name:
         raise InputError(f"{source}: 'name' must be a non-empty string")
     tolerance = DEFAULT_PARALLEL_TOLERANCE_M
     if "parallel_tolerance_m" in data:
-        tolerance = _number(data["parallel_tolerance_m"], source, "parallel_tolerance_m", positive=True)
-    platform_table = _require(data, "platform", source, "")
+        tolerance = validate.number(data["parallel_tolerance_m"], source, "parallel_tolerance_m", positive=True)
+    platform_table = validate.require(data, "platform", source, "")
     if not isinstance(platform_table, Mapping):
         raise InputError(f"{source}: [platform] must be a table")
     unknown = set(platform_table) - {"mass_kg", "com_m"}
     if unknown:
         raise InputError(f"{source}: platform: unknown field(s) {sorted(unknown)}")
-    mass = _number(_require(platform_table, "mass_kg", source, "platform"), source, "platform.mass_kg", positive=True)
-    com = _vector(platform_table.get("com_m", [0.0, 0.0, 0.0]), source, "platform.com_m")
-    pair_tables = _require(data, "pair", source, "")
+    mass = validate.number(validate.require(platform_table, "mass_kg", source, "platform"), source, "platform.mass_kg",
+                           positive=True)
+    com = validate.vector(platform_table.get("com_m", [0.0, 0.0, 0.0]), source, "platform.com_m")
+    pair_tables = validate.require(data, "pair", source, "")
     if not isinstance(pair_tables, list) or not 3 <= len(pair_tables) <= 4:
         count = len(pair_tables) if isinstance(pair_tables, list) else "no"
         raise InputError(f"{source}: a robot needs 3 or 4 [[pair]] tables, found {count}")

@@ -34,8 +34,8 @@ import numpy as np
 import tomli_w
 
 from coordinator.errors import InputError
+from coordinator.model import validate
 from coordinator.model.geodesy import LocalFrame
-from coordinator.model.robot import _name, _number, _vector, _where
 
 # A search area smaller than this is surely a unit or typing mistake.
 MIN_AREA_M2 = 1.0
@@ -117,18 +117,19 @@ def _segments_cross(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarr
 def validate_polygon(points: Any, source: str, context: str) -> np.ndarray:
     """A search polygon from a list of [x, y]: finite, >= 3 vertices, simple, non-zero area; made CCW."""
     if not isinstance(points, list | tuple) or len(points) < 3:
-        raise InputError(f"{_where(source, context)}: expected a list of at least 3 [x, y] vertices, got {points!r}")
+        raise InputError(f"{validate.where(source, context)}: expected a list of at least 3 [x, y] vertices, "
+                         f"got {points!r}")
     vertices = []
     for k, point in enumerate(points):
         if not isinstance(point, list | tuple) or len(point) != 2:
-            raise InputError(f"{_where(source, context)}[{k}]: expected [x, y], got {point!r}")
-        vertices.append([_number(v, source, f"{context}[{k}][{j}]") for j, v in enumerate(point)])
+            raise InputError(f"{validate.where(source, context)}[{k}]: expected [x, y], got {point!r}")
+        vertices.append([validate.number(v, source, f"{context}[{k}][{j}]") for j, v in enumerate(point)])
     polygon = np.array(vertices)
     if len(polygon) > 3 and np.allclose(polygon[0], polygon[-1]):
         polygon = polygon[:-1]  # a closed ring (GeoJSON style)
     for k in range(len(polygon)):
         if np.allclose(polygon[k], polygon[(k + 1) % len(polygon)]):
-            raise InputError(f"{_where(source, context)}: vertices {k} and {(k + 1) % len(polygon)} coincide")
+            raise InputError(f"{validate.where(source, context)}: vertices {k} and {(k + 1) % len(polygon)} coincide")
     count = len(polygon)
     for i in range(count):
         for j in range(i + 2, count):
@@ -136,12 +137,12 @@ def validate_polygon(points: Any, source: str, context: str) -> np.ndarray:
                 continue  # adjacent through the closing edge
             if _segments_cross(polygon[i], polygon[(i + 1) % count], polygon[j], polygon[(j + 1) % count]):
                 raise InputError(
-                    f"{_where(source, context)}: the polygon crosses itself (edge {i}-{(i + 1) % count} "
+                    f"{validate.where(source, context)}: the polygon crosses itself (edge {i}-{(i + 1) % count} "
                     f"and edge {j}-{(j + 1) % count})"
                 )
     area = polygon_area_m2(polygon)
     if abs(area) < MIN_AREA_M2:
-        raise InputError(f"{_where(source, context)}: the polygon's area is {abs(area):.3g} m^2 (degenerate)")
+        raise InputError(f"{validate.where(source, context)}: the polygon's area is {abs(area):.3g} m^2 (degenerate)")
     return polygon if area > 0 else polygon[::-1].copy()
 
 
@@ -174,8 +175,8 @@ def _geojson_ring(path: Path, source: str) -> list[list[float]]:
     if not isinstance(ring, list) or not all(isinstance(p, list) and len(p) in (2, 3) for p in ring):
         raise InputError(f"{source}: {path}: expected the ring as [[lon, lat], ...]")
     for k, point in enumerate(ring):
-        lon = _number(point[0], source, f"{path} vertex {k} longitude")
-        lat = _number(point[1], source, f"{path} vertex {k} latitude")
+        lon = validate.number(point[0], source, f"{path} vertex {k} longitude")
+        lat = validate.number(point[1], source, f"{path} vertex {k} latitude")
         if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
             raise InputError(f"{source}: {path} vertex {k}: [lon, lat] out of range: {point[:2]!r}")
     return [[float(p[0]), float(p[1])] for p in ring]
@@ -195,7 +196,7 @@ def _parse_frame(table: Any, source: str) -> LocalFrame:
     for key in sorted(allowed):
         if key not in table:
             raise InputError(f"{source}: frame: missing field '{key}'")
-        values[key] = _number(table[key], source, f"frame.{key}")
+        values[key] = validate.number(table[key], source, f"frame.{key}")
     if not -90.0 <= values["origin_latitude_deg"] <= 90.0:
         raise InputError(
             f"{source}: frame.origin_latitude_deg: must be in [-90, 90], got {values['origin_latitude_deg']}"
@@ -239,14 +240,14 @@ def _parse_truck(index: int, table: Any, source: str) -> Truck:
         raise InputError(f"{source}: {context}: unknown field(s) {sorted(unknown)}")
     if "name" not in table:
         raise InputError(f"{source}: {context}: missing field 'name'")
-    name = _name(table["name"], source, f"{context}.name")
+    name = validate.name(table["name"], source, f"{context}.name")
     context = f"truck {index + 1} ({name})"
     position = None
     if "position_m" in table:
-        position = tuple(float(v) for v in _vector(table["position_m"], source, f"{context}.position_m"))
+        position = tuple(float(v) for v in validate.vector(table["position_m"], source, f"{context}.position_m"))
     heading = None
     if "heading_deg" in table:
-        heading = _number(table["heading_deg"], source, f"{context}.heading_deg") % 360.0
+        heading = validate.number(table["heading_deg"], source, f"{context}.heading_deg") % 360.0
     return Truck(name, position, heading)
 
 

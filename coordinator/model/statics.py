@@ -226,7 +226,7 @@ def _null_space_feasible(
     return np.any(vertex_ok, axis=1)
 
 
-def _redundant_distribution(
+def redundant_distribution(
     robot: Robot, points: np.ndarray, wrench: Wrench, bounds_n: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Closed-form 4-pair tensions (N, 8), whether they fit (N,), exact feasibility (N,), matrices."""
@@ -264,7 +264,7 @@ def _redundant_tensions(
     tensions, feasible = np.empty((len(points), 2 * robot.pair_count)), np.empty(len(points), dtype=bool)
     for start in range(0, len(points), _REDUNDANT_CHUNK_POSES):
         block = slice(start, start + _REDUNDANT_CHUNK_POSES)
-        block_tensions, fits, block_feasible, matrix = _redundant_distribution(robot, points[block], wrench, bounds_n)
+        block_tensions, fits, block_feasible, matrix = redundant_distribution(robot, points[block], wrench, bounds_n)
         for index in np.flatnonzero(block_feasible & ~fits):
             exact = _linear_program_tensions(matrix[index], rhs, lower, upper)
             if exact is None:
@@ -307,7 +307,7 @@ def _feasible(robot: Robot, points: np.ndarray, wrench: Wrench, bounds: np.ndarr
     feasible = np.empty(len(points), dtype=bool)
     for start in range(0, len(points), _REDUNDANT_CHUNK_POSES):
         block = slice(start, start + _REDUNDANT_CHUNK_POSES)
-        feasible[block] = _redundant_distribution(robot, points[block], wrench, bounds)[2]
+        feasible[block] = redundant_distribution(robot, points[block], wrench, bounds)[2]
     return feasible
 
 

@@ -34,6 +34,7 @@ import contourpy
 import numpy as np
 
 from coordinator.errors import InputError
+from coordinator.model import validate
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import Robot
 from coordinator.model.statics import Wrench, wrench_feasible
@@ -95,13 +96,6 @@ def equilibrium_condition(robot: Robot) -> Condition:
     return Condition("static-equilibrium", bounds)
 
 
-def _finite(value: float, what: str) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise InputError(f"{what} must be a finite number, got {value}")
-    return value
-
-
 def wrench_condition(
     robot: Robot,
     *,
@@ -112,19 +106,19 @@ def wrench_condition(
 ) -> Condition:
     """The wrench-feasible workspace: the robot file's tension window (overrides replace every pair's
     min or max), shrunk by ``margin_n`` at both ends, under gravity and each wrench, within length limits."""
-    margin = _finite(margin_n, "tension margin")
+    margin = validate.finite(margin_n, "tension margin")
     if margin < 0:
         raise InputError(f"tension margin must be >= 0 N, got {margin}")
     bounds = robot.tension_bounds_n().copy()
     if tension_min_n is not None:
-        bounds[:, 0] = _finite(tension_min_n, "minimum tension")
+        bounds[:, 0] = validate.finite(tension_min_n, "minimum tension")
         if bounds[0, 0] < 0:
             raise InputError(f"minimum tension must be >= 0 N (cables only pull), got {tension_min_n}")
     if tension_max_n is not None:
-        bounds[:, 1] = _finite(tension_max_n, "maximum tension")
+        bounds[:, 1] = validate.finite(tension_max_n, "maximum tension")
     for wrench in wrenches:
         for value in (*wrench.force_n, *wrench.moment_nm):
-            _finite(value, "external wrench component")
+            validate.finite(value, "external wrench component")
     bounds[:, 0] += margin
     bounds[:, 1] -= margin
     for key, (low, high) in zip(robot.keys, bounds.tolist(), strict=True):
@@ -322,7 +316,7 @@ class WorkspaceSlice:
 
 def grid_axes(robot: Robot, step_m: float = DEFAULT_STEP_M) -> tuple[np.ndarray, np.ndarray]:
     """x and y sample axes (m) covering the ground projection of the virtual pulleys, one step beyond."""
-    step = _finite(step_m, "grid step")
+    step = validate.finite(step_m, "grid step")
     if step < MIN_STEP_M:
         raise InputError(f"grid step must be >= {MIN_STEP_M} m, got {step}")
     corners = robot.virtual_pulleys_m[:, :2]
@@ -348,7 +342,7 @@ def evaluate_grid(
 ) -> np.ndarray:
     """(nz, ny, nx) bool: the condition at every grid sample; ``progress(done, total)`` after each height."""
     x, y = np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float)
-    heights = [_finite(z, "slice height z") for z in z_m]
+    heights = [validate.finite(z, "slice height z") for z in z_m]
     if len(x) * len(y) * len(heights) > MAX_GRID_SAMPLES:
         raise InputError(
             f"grid of {len(x)} x {len(y)} x {len(heights)} samples exceeds {MAX_GRID_SAMPLES:,}: use a larger step"

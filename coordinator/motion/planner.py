@@ -26,6 +26,7 @@ import numpy as np
 from ruckig import InputParameter, Result, Ruckig, RuckigError, Trajectory
 
 from coordinator.errors import InputError, Refusal
+from coordinator.model import validate
 from coordinator.model.kinematics import cable_rates, inverse_kinematics
 from coordinator.model.robot import Robot
 from coordinator.model.statics import cable_tensions
@@ -140,19 +141,6 @@ class CablePlan:
         if key not in self.keys:
             raise InputError(f"unknown pair {key!r}; the plan has {', '.join(self.keys)}")
         return self.keys.index(key)
-
-
-def _finite_points(points: object, what: str) -> np.ndarray:
-    try:
-        array = np.asarray(points, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{what}: expected [x, y, z] points in metres") from None
-    array = array.reshape(-1, 3) if array.size % 3 == 0 and array.size else None
-    if array is None:
-        raise InputError(f"{what}: expected [x, y, z] points in metres")
-    if not np.all(np.isfinite(array)):
-        raise InputError(f"{what}: coordinates must be finite numbers")
-    return array
 
 
 def cable_limits(robot: Robot, truck_limits: Mapping[str, WinchLimits] | None = None) -> list[CableLimits]:
@@ -285,7 +273,7 @@ def _one_dof(length_m: float, start_speed_mps: float, limits: MotionLimits) -> T
     return trajectory
 
 
-def _sample_segments(
+def sample_segments(
     waypoints: np.ndarray, start_speed_mps: float, limits: MotionLimits, step_s: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
     """Positions, velocities, accelerations (N, 3) and distance travelled (N,) at every step; the duration."""
@@ -352,10 +340,10 @@ def plan_path(
     PathRefusal naming the first offending point along the path, Refusal if no limits can be met.
     """
     config = config or PlannerConfig()
-    points = _finite_points(waypoints_m, "waypoints")
+    points = validate.finite_points(waypoints_m, "waypoints")
     if len(points) < 2:
         raise InputError("a move needs the current position and at least one target")
-    velocity = _finite_points(start_velocity_mps, "start velocity")[0]
+    velocity = validate.finite_points(start_velocity_mps, "start velocity")[0]
     limits = cable_limits(robot, truck_limits)
     checker = _Checker(robot, limits, config)
     waypoints = _merge_collinear(points)
@@ -393,7 +381,7 @@ def _fit_to_winches(robot: Robot, waypoints: np.ndarray, start_speed: float, con
             velocities = accelerations = np.zeros((1, 3))
             travelled, duration = np.zeros(1), 0.0
         else:
-            positions, velocities, accelerations, travelled, duration = _sample_segments(
+            positions, velocities, accelerations, travelled, duration = sample_segments(
                 waypoints, start_speed, motion, config.step_s)
         peak_speed = float(np.max(np.linalg.norm(velocities, axis=1)))
         ramp_s = ramp_duration_s(peak_speed, stop_decel, config.min_ramp_s)
@@ -449,8 +437,8 @@ def plan_move(
     start_velocity_mps: object = (0.0, 0.0, 0.0),
 ) -> CablePlan:
     """Plan and check a straight move from ``start_m`` to ``target_m`` (see ``plan_path``)."""
-    start = _finite_points(start_m, "start position")[:1]
-    target = _finite_points(target_m, "target")[:1]
+    start = validate.finite_points(start_m, "start position")[:1]
+    target = validate.finite_points(target_m, "target")[:1]
     return plan_path(robot, np.vstack([start, target]), config, truck_limits=truck_limits,
                      start_velocity_mps=start_velocity_mps)
 

@@ -1,0 +1,90 @@
+"""The validators of every input file and request: finite numbers, vectors, names, with where they sit.
+
+Each raises ``InputError`` with a message naming the file (``source``) and the field (``context``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from coordinator.errors import InputError
+
+
+def where(source: str, context: str) -> str:
+    """``source: context`` (or ``source`` alone): where in an input file a value sits, for error messages."""
+    return f"{source}: {context}" if context else source
+
+
+def require(table: Mapping[str, Any], key: str, source: str, context: str) -> Any:
+    """``table[key]``; InputError naming the missing field otherwise."""
+    if key not in table:
+        raise InputError(f"{where(source, context)}: missing field '{key}'")
+    return table[key]
+
+
+def number(value: Any, source: str, context: str, *, positive: bool = False, minimum: float | None = None) -> float:
+    """A finite number (not a bool), optionally > 0 or >= ``minimum``; InputError naming where otherwise."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputError(f"{where(source, context)}: expected a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise InputError(f"{where(source, context)}: not a finite number ({value!r})")
+    if positive and number <= 0:
+        raise InputError(f"{where(source, context)}: must be > 0, got {number}")
+    if minimum is not None and number < minimum:
+        raise InputError(f"{where(source, context)}: must be >= {minimum}, got {number}")
+    return number
+
+
+def vector(value: Any, source: str, context: str) -> np.ndarray:
+    """An ``[x, y, z]`` of finite numbers as an array."""
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        raise InputError(f"{where(source, context)}: expected [x, y, z], got {value!r}")
+    return np.array([number(v, source, f"{context}[{k}]") for k, v in enumerate(value)])
+
+
+def vector_pair(value: Any, source: str, context: str) -> np.ndarray:
+    """Two ``[x, y, z]`` points as a 2x3 array."""
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise InputError(f"{where(source, context)}: expected two points [[x, y, z], [x, y, z]], got {value!r}")
+    return np.array([vector(v, source, f"{context}[{k}]") for k, v in enumerate(value)])
+
+
+def name(value: Any, source: str, context: str) -> str:
+    """A non-empty name without '/' or surrounding spaces."""
+    if not isinstance(value, str) or not value or "/" in value or value.strip() != value:
+        raise InputError(f"{where(source, context)}: expected a non-empty name without '/' or spaces, got {value!r}")
+    return value
+
+
+def optional_number(table: Mapping[str, Any], key: str, source: str, context: str, **kw: Any) -> float | None:
+    """``number(table[key])``, or None when the key is absent."""
+    if key not in table:
+        return None
+    return number(table[key], source, f"{context}.{key}", **kw)
+
+
+def finite(value: float, what: str) -> float:
+    """``value`` as a float; InputError naming ``what`` if it is NaN or infinite."""
+    value = float(value)
+    if not math.isfinite(value):
+        raise InputError(f"{what} must be a finite number, got {value}")
+    return value
+
+
+def finite_points(points: object, what: str) -> np.ndarray:
+    """``points`` as an (N, 3) array of finite metres; InputError naming ``what`` otherwise."""
+    try:
+        array = np.asarray(points, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{what}: expected [x, y, z] points in metres") from None
+    array = array.reshape(-1, 3) if array.size % 3 == 0 and array.size else None
+    if array is None:
+        raise InputError(f"{what}: expected [x, y, z] points in metres")
+    if not np.all(np.isfinite(array)):
+        raise InputError(f"{what}: coordinates must be finite numbers")
+    return array
