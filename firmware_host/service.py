@@ -16,11 +16,12 @@ import os
 import sys
 import threading
 from collections.abc import Callable
+from typing import Protocol
 
 from firmware_host.agent import BusLost, TruckAgent
 from firmware_host.can.bus import BusUnavailable
 from firmware_host.can.drive import DriveError
-from firmware_host.config import TruckConfigError, load_truck_config
+from firmware_host.config import TruckConfig, TruckConfigError, load_truck_config
 from firmware_host.control.executor import MotionRefused
 from firmware_host.runtime.clock import Clock
 from firmware_host.runtime.sdnotify import ServiceNotifier
@@ -29,6 +30,15 @@ from firmware_host.wire.key_file import KeyFileError
 from firmware_host.wire.transport import ZenohConfigError
 
 log = logging.getLogger(__name__)
+
+
+class Hardware(Protocol):
+    """What ``main`` stops at exit when it started the truck's hardware itself (the HIL's emulated drives)."""
+
+    def stop(self) -> None: ...
+
+
+HardwareFactory = Callable[[TruckConfig], tuple[Hardware, TruckConfig]]
 
 DEFAULT_CONFIG = "/etc/rdcr/truck.toml"
 DEFAULT_KEYS = "/etc/rdcr/site-keys.toml"
@@ -65,18 +75,20 @@ def status_line(agent: TruckAgent) -> str:
     return f"truck {agent.config.truck_id}: " + "; ".join(parts)
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None, *, hardware: HardwareFactory | None = None) -> None:
     """``rdcr-agent --config TRUCK.toml``: enable, hold and report the truck's winches on stdout.
 
     Exit codes: 0 stopped (SIGTERM, --duration), drives braked and disabled; 2 bad truck file, key file or
     Zenoh setting, or bus unavailable at start; 3 a drive failed at start; 4 (EXIT_BUS_LOST) the CAN bus was
     gone at shutdown, drives possibly left to their heartbeat consumer; 1 a shutdown that hung past
     SHUTDOWN_LIMIT_S (every thread's stack is in the log). Errors are one line on stderr.
+
+    ``hardware`` stands in for the truck's drives (``python -m hil.agent``): given the truck file it
+    starts them and returns what to stop at exit and the truck file the agent must use instead.
     """
     parser = argparse.ArgumentParser(prog="rdcr-agent", description=main.__doc__)
     parser.add_argument("--config", default=os.environ.get("RDCR_TRUCK_CONFIG", DEFAULT_CONFIG),
                         help=f"truck file (TOML; default $RDCR_TRUCK_CONFIG or {DEFAULT_CONFIG})")
-    parser.add_argument("--hil", action="store_true", help="run emulated drives behind the configured bus")
     parser.add_argument("--duration", type=float, default=None, help="run this many seconds (default: forever)")
     parser.add_argument("--report-period", type=float, default=1.0, help="seconds between status lines")
     parser.add_argument("--no-enable", action="store_true", help="boot and report only, do not enable")
@@ -95,13 +107,11 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--connect needs --site and --keys")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s %(message)s")
     stop = StopSignals()
-    world = None
+    world: Hardware | None = None
     try:
         config = load_truck_config(args.config)
-        if args.hil:  # the HIL is hardware: only the entry point may reach for it
-            from hil.world import start_hil_for
-
-            world, config = start_hil_for(config)
+        if hardware is not None:
+            world, config = hardware(config)
         agent = TruckAgent(config, clock=Clock(args.clock_offset, args.clock_drift_ppm))
     except (TruckConfigError, BusUnavailable) as error:
         print(f"rdcr-agent: error: {error}", file=sys.stderr)

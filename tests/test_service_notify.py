@@ -53,7 +53,7 @@ def test_agent_service_notifies_ready_watchdog_and_stopping(notify_socket, tmp_p
     truck_file = tmp_path / "truck.toml"
     truck_file.write_text(tomli_w.dumps(data))
     env = {**os.environ, "NOTIFY_SOCKET": str(path), "WATCHDOG_USEC": "400000"}
-    agent = subprocess.Popen([sys.executable, "-m", "firmware_host.service", "--config", str(truck_file), "--hil",
+    agent = subprocess.Popen([sys.executable, "-m", "hil.agent", "--config", str(truck_file),
                               "--report-period", "0.2"], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True)
     try:

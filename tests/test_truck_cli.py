@@ -1,4 +1,4 @@
-"""`rdcr winch ...` and `rdcr-agent` with --hil: exit codes, JSON output, refusals."""
+"""`rdcr winch ... --hil` and `rdcr-agent` on emulated drives (hil.agent): exit codes, JSON output, refusals."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from truck_helpers import write_truck_file
 
 from coordinator.cli.main import run
-from firmware_host.service import main as agent_main
+from hil.agent import main as agent_main
 
 _names = itertools.count()
 
@@ -50,7 +50,7 @@ def test_refusals_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 def test_agent_runs_holds_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as done:
-        agent_main(["--config", str(_file(tmp_path)), "--hil", "--duration", "0.5", "--report-period", "0.2"])
+        agent_main(["--config", str(_file(tmp_path)), "--duration", "0.5", "--report-period", "0.2"])
     assert done.value.code == 0
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert lines and lines[-1]["winches"][0]["mode"] == "running"

@@ -25,7 +25,7 @@ from hil.world import World
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "examples" / "truck-t1.toml"
-EDS = ROOT / "hil" / "rdcr_drive.eds"
+EDS = ROOT / "hil" / "drives" / "rdcr_drive.eds"
 _channels = itertools.count()
 
 
