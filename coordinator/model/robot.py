@@ -23,6 +23,7 @@ import tomli_w
 
 from coordinator.errors import InputError
 from coordinator.model import validate
+from firmware_host.runtime.atomic_write import write_text_atomically
 
 GRAVITY_MPS2 = 9.80665
 DEFAULT_PARALLEL_TOLERANCE_M = 1e-3
@@ -365,7 +366,5 @@ def save_robot(robot: Robot, path: str | Path, *, overwrite: bool = False, heade
     text = tomli_w.dumps(robot_to_dict(robot))
     if header:
         text = "".join(f"# {line}\n" for line in header.splitlines()) + text
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    write_text_atomically(path, text)
     return path

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import datetime
 import json
-import os
 import threading
 from pathlib import Path
+
+from firmware_host.runtime.atomic_write import write_text_atomically
 
 
 class EStopLatch:
@@ -31,9 +32,4 @@ class EStopLatch:
             self.latched, self.reason = latched, reason
             data = {"latched": latched, "reason": reason,
                     "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
-            temporary = self.path.with_suffix(".tmp")
-            with open(temporary, "w", encoding="utf-8") as file:
-                json.dump(data, file)
-                file.flush()
-                os.fsync(file.fileno())
-            os.replace(temporary, self.path)
+            write_text_atomically(self.path, json.dumps(data))

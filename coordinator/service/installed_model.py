@@ -19,7 +19,7 @@ from pathlib import Path
 
 from coordinator.errors import RdcrError
 from coordinator.model.robot import Robot, parse_robot
-from firmware_host.control.homing_state import write_text_atomically
+from firmware_host.runtime.atomic_write import write_text_atomically
 
 MODEL_FILE = "installed-robot.toml"
 RECORD_FILE = "installed-robot.json"
