@@ -47,6 +47,7 @@ from coordinator.service.estimator import Estimator, PairReading
 from coordinator.service.estop_latch import EStopLatch
 from coordinator.service.fleet_link import FleetLink
 from coordinator.service.installed_model import InstalledModelStore
+from coordinator.service.preconditions import Preconditions
 from coordinator.service.tether import TetherControl
 from firmware_host import wire as p
 from firmware_host.wire.key_file import Keyring
@@ -117,6 +118,22 @@ class Coordinator:
                                    config=self.config.estimator, clock=clock)
         self.tether = TetherControl(self.fleet, tether_agent, lambda: self.robot, self.estimator, self.config.tether,
                                     clock)
+        self.preconditions = Preconditions(lambda: (self.robot, self.robot_hash), self.fleet, self.estimator,
+                                           self.estop, self.runner, self.jogs, self.tether, self.config)
+        self._handlers: dict[type, Callable[[Any], p.OperatorReply]] = {
+            p.StatusRequest: lambda body: p.OperatorReply(ok=True, data=self.status()),
+            p.MoveRequest: lambda body: self._move([body.target_m], body),
+            p.PathRequest: self._path,
+            p.StopRequest: self._stop,
+            p.EStopRequest: lambda body: self._estop(body.reason),
+            p.ResetRequest: lambda body: self._reset(body.truck, body.winch),
+            p.TetherRequest: lambda body: self.tether.handle(body, self.preconditions.manual,
+                                                             [jog["pair"] for jog in self.jogs.active()]),
+            p.JogRequest: self._jog,
+            p.HomeRequest: self._home,
+            p.InstallRobotRequest: self._install_robot,
+            p.CartesianJogRequest: self._cartesian_jog,
+        }
         self._requests: queue.Queue[zenoh.Query] = queue.Queue(_MAX_QUEUED_REQUESTS)
         self._stopping = threading.Event()
         self._threads = [threading.Thread(target=self._serve, name="coordinator-requests", daemon=True),
@@ -185,77 +202,6 @@ class Coordinator:
         if self._estimate_publisher is not None:
             self._estimate_publisher.put(self._replies.pack(p.estimate_key(self.site.name), estimate))
 
-    def _faults(self, views: dict[str, Any]) -> list[str]:
-        """Active faults of the robot's trucks: reported faults, winch faults in telemetry, snagged pairs."""
-        faults = [f"fault {record.describe()}" for truck in dict.fromkeys(pair.truck for pair in self.robot.pairs)
-                  for record in views[truck].faults]
-        for pair in self.robot.pairs:
-            view = views[pair.truck]
-            winch = view.winch(pair.winch)
-            reported = any(record.winch == pair.winch for record in view.faults)
-            if view.present and winch is not None and winch.fault and not reported:
-                faults.append(f"pair {pair.key}: fault {winch.fault}")
-        state = self.estimator.latest()
-        if state is not None:
-            faults.extend(state.snags)
-        return faults
-
-    def _fleet_problems(self, *, running: bool = False) -> list[str]:
-        """Why a move could not start (or, ``running``, go on) now; empty when every truck is ready."""
-        bound_s = self.config.max_clock_uncertainty_s * (self.config.running_uncertainty_factor if running else 1.0)
-        problems = []
-        views = {view.name: view for view in self.fleet.views()}
-        for truck in dict.fromkeys(pair.truck for pair in self.robot.pairs):
-            view = views[truck]
-            if not view.present:
-                problems.append(f"truck {truck} not present: {view.absent_reason}")
-                continue
-            if view.presence is None:
-                problems.append(f"truck {truck}: no Presence heartbeat yet (its winch limits are unknown)")
-            elif view.presence.robot_hash != self.robot_hash:
-                problems.append(f"truck {truck} has not confirmed robot model {self.robot_hash[:12]} (it reports "
-                                f"{view.presence.robot_hash[:12] or 'none'}; a truck that never does may hold "
-                                "another site key)")
-            if view.clock_uncertainty_s is None:
-                problems.append(f"truck {truck}: clock not synchronised yet")
-            elif view.clock_uncertainty_s > bound_s:
-                problems.append(f"truck {truck}: clock uncertainty {view.clock_uncertainty_s * 1e3:.2f} ms exceeds "
-                                f"{bound_s * 1e3:.2f} ms")
-            if view.telemetry_age_s is None:
-                problems.append(f"truck {truck}: no telemetry yet")
-            elif view.telemetry_age_s > self.config.fleet.telemetry_max_age_s:
-                problems.append(f"truck {truck}: telemetry {view.telemetry_age_s:.2f} s old "
-                                f"(limit {self.config.fleet.telemetry_max_age_s} s)")
-        for pair in self.robot.pairs:
-            view = views[pair.truck]
-            if view.present and view.telemetry is not None and view.winch(pair.winch) is None:
-                problems.append(f"pair {pair.key}: truck {pair.truck} reports no winch {pair.winch}")
-        return problems + self._faults(views)
-
-    def _move_problems(self) -> list[str]:
-        """Everything that forbids starting a move now."""
-        problems = []
-        if self.estop.latched:
-            problems.append(f"e-stop latched ({self.estop.reason or 'no reason given'}); reset first")
-        move = self.runner.active()
-        if move is not None:
-            problems.append(f"move {move.move_id} is still {move.state}; stop it first")
-        problems.extend(f"jog of {jog['pair']} running" for jog in self.jogs.active())
-        problems.extend(self.tether.move_problems())
-        problems.extend(self._fleet_problems())
-        views = {view.name: view for view in self.fleet.views()}
-        for pair in self.robot.pairs:
-            winch = views[pair.truck].winch(pair.winch)
-            if views[pair.truck].present and winch is not None and not winch.homed:
-                problems.append(f"pair {pair.key}: winch not homed")
-            elif views[pair.truck].present and winch is not None and winch.drive_state.endswith(")"):
-                # The truck names the executor's mode when it is not running, e.g. "... (releasing brake)"
-                # while it re-enables after a reset: its trajectories would be refused.
-                problems.append(f"pair {pair.key}: winch not running ({winch.drive_state})")
-        if self.estimator.latest() is None:
-            problems.append(f"no position estimate: {self.estimator.error}")
-        return problems
-
     # --- supervision ---------------------------------------------------------------------------
     def _stop_for(self, truck: str, reason: str, *, any_move: bool = False, quick: bool = False) -> None:
         """Pull authority in at once (from a fleet callback) if the running move involves ``truck``."""
@@ -288,8 +234,8 @@ class Coordinator:
                 if move is None:
                     continue
                 state = self.estimator.latest()
-                problems = self._fleet_problems(running=True)
-                faulted = bool(self._faults({view.name: view for view in self.fleet.views()}))
+                problems = self.preconditions.fleet_problems(running=True)
+                faulted = bool(self.preconditions.faults({view.name: view for view in self.fleet.views()}))
                 if state is None:  # e.g. lengths the model cannot explain: a sensing fault or a slipped cable
                     problems.append(f"position estimate lost: {self.estimator.error}")
                     faulted = True
@@ -375,34 +321,21 @@ class Coordinator:
             log.error("audit log write failed: %s", error)
 
     def _dispatch(self, body: Any) -> p.OperatorReply:
-        if isinstance(body, p.StatusRequest):
-            return p.OperatorReply(ok=True, data=self.status())
-        if isinstance(body, p.MoveRequest):
-            return self._move([body.target_m], body)
-        if isinstance(body, p.PathRequest):
-            if not body.waypoints_m:
-                raise InputError("path request: no waypoints")
-            return self._move(body.waypoints_m, body)
-        if isinstance(body, p.StopRequest):
-            text = self.runner.pull_in(f"operator stop{': ' + body.reason if body.reason else ''}")
-            jogs = self.jogs.stop_all()
-            text += (f"; jog of {', '.join(jogs)} stopped" if jogs else "") + self.tether.halt()
-            return p.OperatorReply(ok=True, message=text)
-        if isinstance(body, p.EStopRequest):
-            return self._estop(body.reason)
-        if isinstance(body, p.ResetRequest):
-            return self._reset(body.truck, body.winch)
-        if isinstance(body, p.TetherRequest):
-            return self.tether.handle(body, self._manual_preconditions, [jog["pair"] for jog in self.jogs.active()])
-        if isinstance(body, p.JogRequest):
-            return self._jog(body)
-        if isinstance(body, p.HomeRequest):
-            return self._home(body)
-        if isinstance(body, p.InstallRobotRequest):
-            return self._install_robot(body)
-        if isinstance(body, p.CartesianJogRequest):
-            return self._cartesian_jog(body)
-        raise InputError(f"unsupported request {type(body).__name__}")
+        handler = self._handlers.get(type(body))
+        if handler is None:
+            raise InputError(f"unsupported request {type(body).__name__}")
+        return handler(body)
+
+    def _path(self, request: p.PathRequest) -> p.OperatorReply:
+        if not request.waypoints_m:
+            raise InputError("path request: no waypoints")
+        return self._move(request.waypoints_m, request)
+
+    def _stop(self, request: p.StopRequest) -> p.OperatorReply:
+        text = self.runner.pull_in(f"operator stop{': ' + request.reason if request.reason else ''}")
+        jogs = self.jogs.stop_all()
+        text += (f"; jog of {', '.join(jogs)} stopped" if jogs else "") + self.tether.halt()
+        return p.OperatorReply(ok=True, message=text)
 
     def _limits(self, request: p.MoveRequest | p.PathRequest) -> MotionLimits:
         """The configured limits, lowered (never raised) by the request's non-zero ones."""
@@ -414,7 +347,7 @@ class Coordinator:
 
     def _move(self, targets: list[tuple[float, float, float]],
               request: p.MoveRequest | p.PathRequest) -> p.OperatorReply:
-        problems = self._move_problems()
+        problems = self.preconditions.move_problems()
         if problems:
             raise Refusal("move refused: " + "; ".join(problems))
         state = self.estimator.latest()
@@ -501,24 +434,10 @@ class Coordinator:
             parts.append(f"not delivered to {', '.join(failed)}")
         return p.OperatorReply(ok=not failed, code="ok" if not failed else "refused", message="; ".join(parts))
 
-    def _manual_preconditions(self, truck: str, what: str) -> None:
-        problems = []
-        if self.estop.latched:
-            problems.append(f"e-stop latched ({self.estop.reason}); reset first")
-        if (move := self.runner.active()) is not None:
-            problems.append(f"move {move.move_id} is {move.state}")
-        view = self.fleet.view(truck)
-        if not view.present:
-            problems.append(f"truck {truck} not present: {view.absent_reason}")
-        elif view.clock_uncertainty_s is None:
-            problems.append(f"truck {truck}: clock not synchronised yet")
-        if problems:
-            raise Refusal(f"{what} refused: " + "; ".join(problems))
-
     def _jog(self, request: p.JogRequest) -> p.OperatorReply:
         self._check_winch(request.truck, request.winch)
         what = f"jog {request.truck}/{request.winch}"
-        self._manual_preconditions(request.truck, what)
+        self.preconditions.manual(request.truck, what)
         limits = self.fleet.view(request.truck).limits(request.winch)
         if limits is not None and abs(request.rate_mps) > limits.max_speed_mps:
             raise Refusal(f"{what} refused: {abs(request.rate_mps)} m/s exceeds the winch's {limits.max_speed_mps} m/s")
@@ -528,7 +447,7 @@ class Coordinator:
     def _home(self, request: p.HomeRequest) -> p.OperatorReply:
         self._check_winch(request.truck, request.winch)
         what = f"home {request.truck}/{request.winch}"
-        self._manual_preconditions(request.truck, what)
+        self.preconditions.manual(request.truck, what)
         self.fleet.send(request.truck, p.Home(request.winch, request.length_m))
         return p.OperatorReply(ok=True, message=f"{what} at {request.length_m:.3f} m sent (watch status for homed)")
 
@@ -579,7 +498,7 @@ class Coordinator:
         what = f"cartesian jog at ({', '.join(f'{v:+.3f}' for v in velocity)}) m/s"
         if speed > limit:
             raise Refusal(f"{what} refused: {speed:.3f} m/s exceeds the speed limit {limit} m/s")
-        problems = [text for text in self._move_problems() if not text.startswith("jog of ")]
+        problems = [text for text in self.preconditions.move_problems() if not text.startswith("jog of ")]
         state = self.estimator.latest()
         if problems or state is None:
             raise Refusal(f"{what} refused: " + "; ".join(problems or ["no position estimate"]))
@@ -629,8 +548,8 @@ class Coordinator:
         move = self.runner.current()
         state = self.estimator.latest()
         # Faults first: whatever fault the reply lists, the readiness computed after it has seen too.
-        faults = self._faults({view.name: view for view in self.fleet.views()})
-        not_ready = self._move_problems()
+        faults = self.preconditions.faults({view.name: view for view in self.fleet.views()})
+        not_ready = self.preconditions.move_problems()
         return {
             "site": self.site.name,
             "robot": self.robot.name,
