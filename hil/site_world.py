@@ -3,7 +3,7 @@
 ``SiteWorld(robot, truck_configs)`` powers on each truck's drives (``hil.world.World``) with the shaft at
 the length that holds the platform at ``start_position_m``, then runs the plant at ``plant_hz``: it reads
 every drive's shaft position, converts it to the pair's free cable length (the drum's physical truth,
-``firmware_host.control.winch.CableModel``), settles the platform (``hil.physics.plant.CablePlant``) and feeds
+``firmware_host.can.winch.CableModel``), settles the platform (``hil.physics.plant.CablePlant``) and feeds
 each pair's tension back to its drive as load torque. The platform's true position is logged for
 path-deviation measurement. A truck file whose winch has ``role = "tether"`` (the end-effector's tether)
 gets the daughter robot's load model (``hil.physics.tether.TetherLoad``):
@@ -27,9 +27,10 @@ from typing import Any, TextIO
 import numpy as np
 
 from coordinator.model.robot import Robot, load_robot
+from firmware_host.can.winch import CableModel
 from firmware_host.config import TruckConfig, load_truck_config
-from firmware_host.control.winch import CableModel
 from hil import world as single_world
+from hil.hardware_process import add_realtime_argument, enter_world_process
 from hil.json_lines import serve_requests
 from hil.physics.plant import CablePlant, PlantState
 from hil.physics.tether import DEFAULT_DAUGHTER_MASS_KG, TetherLoad
@@ -134,9 +135,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--plant-log", type=Path, default=None, help="JSON lines of the plant's true state")
     parser.add_argument("--daughter-mass-kg", type=float, default=DEFAULT_DAUGHTER_MASS_KG,
                         help="the daughter robot on a tether winch (default %(default)s kg)")
-    single_world.add_realtime_argument(parser)
+    add_realtime_argument(parser)
     args = parser.parse_args(argv)
-    single_world.enter_world_process(args.realtime_priority)
+    enter_world_process(args.realtime_priority)
     log_file = args.plant_log.open("w", buffering=1) if args.plant_log else None
     site = SiteWorld(load_robot(args.robot), [load_truck_config(path) for path in args.config], args.transport,
                      tuple(args.start), args.plant_hz, log_file, args.daughter_mass_kg)

@@ -16,21 +16,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from typing import Any
 
 from firmware_host.can import cia402 as od
+from firmware_host.can.winch import CableModel
 from firmware_host.config import BusConfig, TruckConfig, WinchConfig, load_truck_config
-from firmware_host.control.winch import CableModel
-from firmware_host.runtime.scheduling import enter_realtime
 from hil.drives import injection
 from hil.drives.drive import DriveHost, EmulatedDrive, MotorParams
+from hil.hardware_process import add_realtime_argument, enter_world_process
 from hil.json_lines import serve_requests
 from hil.links.transport import make_link
 
 DEFAULT_LOAD_TENSION_N = 400.0
-DEFAULT_REALTIME_PRIORITY = 30  # above an agent's control loop (the example truck files suggest 20)
-_GIL_SWITCH_S = 0.0005  # a drive thread woken by a frame waits at most this long for another thread's turn
 
 
 class World:
@@ -111,21 +108,6 @@ def handle_request(world: World, request: dict[str, Any]) -> dict[str, Any]:
         return {"ok": True, "drive": drive_report(world.drive(truck, winch))}
     world.inject(truck, winch, request["fault"], **request.get("params", {}))
     return {"ok": True}
-
-
-def enter_world_process(realtime_priority: int) -> None:
-    """Scheduling of a world process, before it starts threads: a short GIL switch interval and SCHED_FIFO
-    ``realtime_priority`` for every thread (0 or not permitted: best effort)."""
-    sys.setswitchinterval(_GIL_SWITCH_S)
-    if realtime_priority > 0:
-        enter_realtime(realtime_priority)
-
-
-def add_realtime_argument(parser: argparse.ArgumentParser, default: int = DEFAULT_REALTIME_PRIORITY) -> None:
-    """The ``--realtime-priority`` option of a world process (the drives and the plant, or the link proxies)."""
-    parser.add_argument("--realtime-priority", type=int, default=default, choices=range(100),
-                        metavar="0-99", help="SCHED_FIFO priority of every thread of this emulated hardware, 0 for "
-                        "best effort (default %(default)s)")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -25,8 +25,8 @@ from coordinator.client import CoordinatorClient
 from coordinator.model.robot import GRAVITY_MPS2, load_robot
 from coordinator.model.statics import cable_tensions
 from firmware_host import wire as p
+from firmware_host.can.winch import CableModel
 from firmware_host.config import load_truck_config
-from firmware_host.control.winch import CableModel
 from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet, all_present, home_all, start_move, status, wait_move_end, wait_status
 from hil.physics.tether import DEFAULT_DAUGHTER_MASS_KG

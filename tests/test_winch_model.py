@@ -9,8 +9,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from firmware_host.can import cia402 as od
+from firmware_host.can.winch import CableModel
 from firmware_host.config import DrumConfig
-from firmware_host.control.winch import CableModel
 
 PLAIN = DrumConfig(radius_m=0.1, gear_ratio=10.0, counts_per_rev=4096, direction=1, cable_length_m=80.0,
                    routing_offset_m=3.0)

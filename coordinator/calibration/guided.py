@@ -24,7 +24,7 @@ import numpy as np
 from coordinator.calibration.measurements import Measurements
 from coordinator.errors import Refusal
 from coordinator.model.robot import Robot
-from coordinator.service.fleet_link import FleetConfig
+from firmware_host.wire import DEFAULT_TELEMETRY_MAX_AGE_S
 
 # A winch reporting more than this rate is moving: its length is not the one at the mark.
 MAX_REST_RATE_MPS = 0.002
@@ -42,7 +42,7 @@ class LengthReadingRefused(Refusal):
 
 
 def pair_lengths(status: dict[str, Any], robot: Robot, *,
-                 max_age_s: float = FleetConfig.telemetry_max_age_s,
+                 max_age_s: float = DEFAULT_TELEMETRY_MAX_AGE_S,
                  max_rate_mps: float = MAX_REST_RATE_MPS) -> tuple[dict[str, float], list[str]]:
     """The robot's pair lengths by key (file order) from one coordinator status, and the problems found.
 

@@ -39,12 +39,13 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
+import msgspec
 import numpy as np
 
 from coordinator.errors import InputError, Refusal
 from coordinator.motion.planner import CablePlan, plan_chunks
-from coordinator.service.fleet_link import FleetLink
 from firmware_host.wire import QUICK_STOP_LEAD_S, STOP_LEAD_S, Authority, Jog, SetModel, Stop, TrajectoryChunk
 from firmware_host.wire.timescale import latest_authority_s, ramp_extent_s
 
@@ -53,6 +54,18 @@ log = logging.getLogger(__name__)
 RUNNING, STOPPING, STOPPED, DONE, FAILED = "running", "stopping", "stopped", "done", "failed"
 ACTIVE_STATES = (RUNNING, STOPPING)
 
+
+class TruckLink(Protocol):
+    """What a move and a jog need of the coordinator's fleet link (``coordinator.service.fleet_link``)."""
+
+    def send(self, truck: str, body: msgspec.Struct) -> None:
+        """Sign and send one command to ``truck``."""
+
+    def to_truck_s(self, truck: str, t_s: float) -> float:
+        """A coordinator time in ``truck``'s clock."""
+
+    def reported_authority_s(self, truck: str, move_id: str) -> float | None:
+        """The authority ``truck`` last reported for ``move_id``, in the coordinator's clock."""
 
 @dataclass(frozen=True)
 class MotionConfig:
@@ -155,7 +168,7 @@ class Move:
 class MoveRunner:
     """Owns the current move: starts it, keeps streaming and authority going, pulls authority in."""
 
-    def __init__(self, fleet: FleetLink, config: MotionConfig | None = None,
+    def __init__(self, fleet: TruckLink, config: MotionConfig | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.fleet = fleet
         self.config = config or MotionConfig()
@@ -369,7 +382,7 @@ class JogLeases:
     ``until_s`` = its end (truck clock) until then. If the coordinator dies, the trucks' leases stop the jog.
     """
 
-    def __init__(self, fleet: FleetLink, refresh_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, fleet: TruckLink, refresh_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
         self.fleet = fleet
         self.refresh_s = refresh_s
         self.clock = clock

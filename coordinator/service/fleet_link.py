@@ -36,7 +36,6 @@ log = logging.getLogger(__name__)
 
 DEFAULT_STALE_PERIODS = 3.0
 ESTIMATE_REUSE_S = 0.05  # a clock estimate (offset, drift, bound) is reused this long
-DEFAULT_TELEMETRY_MAX_AGE_S = 0.4  # 10 periods of the agents' 25 Hz telemetry
 SENDER = "coordinator"
 
 
@@ -45,7 +44,7 @@ class FleetConfig:
     """Freshness rules of the fleet link."""
 
     stale_periods: float = DEFAULT_STALE_PERIODS  # heartbeat periods without news before a truck is absent
-    telemetry_max_age_s: float = DEFAULT_TELEMETRY_MAX_AGE_S  # older telemetry is stale
+    telemetry_max_age_s: float = p.DEFAULT_TELEMETRY_MAX_AGE_S  # older telemetry is stale
 
 
 @dataclass(frozen=True)

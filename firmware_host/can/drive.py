@@ -18,8 +18,8 @@ import can
 import canopen
 
 from firmware_host.can import cia402 as od
+from firmware_host.can.winch import CableModel
 from firmware_host.config import TruckConfig, WinchConfig
-from firmware_host.control.winch import CableModel
 from firmware_host.runtime.clock import Clock
 
 log = logging.getLogger(__name__)

@@ -14,9 +14,9 @@ import dataclasses
 from firmware_host.can import cia402 as od
 from firmware_host.can.cia402 import State
 from firmware_host.can.drive import Feedback
+from firmware_host.can.winch import CableModel
 from firmware_host.config import WinchConfig
 from firmware_host.control.setpoints import Setpoint
-from firmware_host.control.winch import CableModel
 
 _SPEED_MARGIN = 1.05  # numerical slack on the speed and acceleration limits
 _ACCEL_MARGIN = 1.5  # sampled acceleration of a jerk-limited ramp overshoots slightly between cycles

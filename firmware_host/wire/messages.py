@@ -25,6 +25,9 @@ STOP_LEAD_S = 0.05
 # instant; one that hears later catches up (``timescale.catch_up_ramp_s``: it stops where the others do).
 QUICK_STOP_LEAD_S = 0.005
 DEFAULT_HEARTBEAT_PERIOD_S = 0.5
+# Telemetry older than this is stale (10 periods of a truck's 25 Hz telemetry): a coordinator holds no move
+# on it, a guided calibration reads no mark from it.
+DEFAULT_TELEMETRY_MAX_AGE_S = 0.4
 MAX_CHUNK_SAMPLES = 10_000
 _HASH = re.compile(r"^[0-9a-f]{64}$")
 

@@ -27,8 +27,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from hil.hardware_process import add_realtime_argument, enter_world_process
 from hil.json_lines import serve_requests
-from hil.world import add_realtime_argument, enter_world_process
 
 _CHUNK_BYTES = 65536
 LINK_REALTIME_PRIORITY = 25  # the radio: hardware like the world's drives (30), above the agents' cycles

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from coordinator.model.robot import GRAVITY_MPS2
-from firmware_host.control.winch import CableModel
+from firmware_host.can.winch import CableModel
 from hil.drives.drive import EmulatedDrive
 
 DEFAULT_DAUGHTER_MASS_KG = 15.0
