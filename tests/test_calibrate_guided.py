@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomli_w
-from fleet_helpers import EXAMPLES, ROBOT_FILE, SITE_FILE, TRUCK_FILES, FleetRun
+from helpers.fleet import EXAMPLES, ROBOT_FILE, SITE_FILE, TRUCK_FILES, FleetRun
 
 from coordinator.calibration.guided import LengthReadingRefused, calibrated_robot_path, pair_lengths, read_pair_lengths
 from coordinator.calibration.measurements import load_measurements

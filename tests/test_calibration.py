@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from calibration_helpers import PAPER_POINTS_M, synthetic, true_virtual
+from helpers.calibration import PAPER_POINTS_M, synthetic, true_virtual
 
 from coordinator.calibration.design import candidate_points
 from coordinator.calibration.ground import CalibrationRefusal, GroundProblem, calibrate_ground, pole_top_prior

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from calibration_helpers import PAPER_POINTS_M, synthetic
+from helpers.calibration import PAPER_POINTS_M, synthetic
 
 from coordinator.calibration.measurements import load_measurements, save_measurements
 from coordinator.cli.main import run

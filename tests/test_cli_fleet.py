@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from coordinator_helpers import SITE_FILE, SITE_NAME, ServiceProcess
+from helpers.coordinator import SITE_FILE, SITE_NAME, ServiceProcess
 
 from coordinator.cli.fleet import lawnmower
 from coordinator.cli.main import run

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from geometry_helpers import EXAMPLES
+from helpers.geometry import EXAMPLES
 
 from coordinator.cli.main import run
 from coordinator.model.kinematics import cable_rates, inverse_kinematics

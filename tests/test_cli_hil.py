@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from fleet_helpers import CLOCK_BOUND_MS, ROBOT_FILE, SITE_FILE, START_M, TRUCK_FILES
+from helpers.fleet import CLOCK_BOUND_MS, ROBOT_FILE, SITE_FILE, START_M, TRUCK_FILES
 
 from coordinator.client import CoordinatorClient
 from coordinator.model.kinematics import inverse_kinematics

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from helpers.waiting import wait_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -263,16 +264,6 @@ def link():
     finally:
         truck.close()
         coordinator.close()
-
-
-def wait_for(condition, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def true_offset_now(truck_clock: Clock) -> tuple[float, float, float]:

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, wait_for
+from helpers.coordinator import ROBOT_FILE, SITE_FILE, SITE_NAME
+from helpers.waiting import wait_for
 
 from coordinator.cli.main import run
 from coordinator.client import CoordinatorClient

@@ -11,7 +11,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, ServiceProcess
+from helpers.coordinator import ROBOT_FILE, SITE_FILE, SITE_NAME, ServiceProcess
 
 from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError

@@ -16,7 +16,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
-from fleet_helpers import (
+from helpers.fleet import (
     LOST_TRUCK_PATH_M,
     ON_PATH_M,
     FleetRun,

@@ -14,6 +14,7 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+from helpers.waiting import wait_for
 
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.motion.planner import PlannerConfig, plan_chunks, plan_move
@@ -29,14 +30,6 @@ from hil.site_world import SiteWorld
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 SITE = "test-site"
 START = np.array([0.0, 0.0, 1.0])
-
-
-def _wait_for(condition, timeout_s: float, what: str, poll_s: float = 0.01) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(poll_s)
 
 
 @dataclasses.dataclass
@@ -110,7 +103,7 @@ def truck_side(paper_robot, tmp_path):
                     side.send(truck, p.SetModel(paper_robot.model_hash()))
             return all(link.robot_hash for link in links.values())
 
-        _wait_for(model_told, 20.0, "SetModel on every truck", poll_s=0.2)
+        wait_for(model_told, 20.0, "SetModel on every truck", period_s=0.2)
         yield side
     finally:
         for link in links.values():
@@ -188,9 +181,9 @@ def test_forged_and_wrong_model_commands_move_nothing(truck_side, tmp_path):
     truck_side.coordinator.put(key, b"\x93not msgpack")
     wrong = plan_chunks(plan, "t2/w1", "wrong", t0)[0]
     truck_side.send("t2", msgspec.structs.replace(wrong, robot_hash="f" * 64))
-    _wait_for(lambda: truck_side.links["t1"].verifier.counts[p.Reason.BAD_MAC] >= 1, 10.0, "forged chunks rejected")
-    _wait_for(lambda: truck_side.links["t1"].verifier.counts[p.Reason.MALFORMED] >= 1, 10.0, "garbage rejected")
-    _wait_for(lambda: any(f.code == "trajectory_refused" for f in truck_side.faults), 10.0, "model mismatch fault")
+    wait_for(lambda: truck_side.links["t1"].verifier.counts[p.Reason.BAD_MAC] >= 1, 10.0, "forged chunks rejected")
+    wait_for(lambda: truck_side.links["t1"].verifier.counts[p.Reason.MALFORMED] >= 1, 10.0, "garbage rejected")
+    wait_for(lambda: any(f.code == "trajectory_refused" for f in truck_side.faults), 10.0, "model mismatch fault")
     assert "robot model" in next(f.message for f in truck_side.faults if f.code == "trajectory_refused")
     time.sleep(0.5)
     assert np.linalg.norm(np.asarray(truck_side.world.plant_report()["position_m"]) - START) < 2e-3
@@ -206,7 +199,7 @@ def test_a_latched_fault_is_published_at_once_not_at_the_next_telemetry(truck_si
     side.links["t1"] = link  # closed by the fixture
     link.start()
     side.world.world.inject("t1", "w1", "drive_fault", code=0x2310)
-    _wait_for(lambda: any(f.truck == "t1" and f.active for f in side.faults), 10.0, "t1's fault, well before "
+    wait_for(lambda: any(f.truck == "t1" and f.active for f in side.faults), 10.0, "t1's fault, well before "
               "its next telemetry in 30 s")
     fault = next(f for f in side.faults if f.truck == "t1")
     assert fault.winch == "w1" and "2310" in fault.message.lower()

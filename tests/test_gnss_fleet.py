@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from truck_helpers import hil_truck, make_config
+from helpers.truck import hil_truck, make_config
 
 from coordinator.cli.main import run
 from coordinator.model.robot import load_robot

@@ -13,7 +13,7 @@ import can
 import canopen
 import pytest
 from canopen.profiles.p402 import BaseNode402
-from truck_helpers import wait_for
+from helpers.waiting import wait_for
 
 from firmware_host.can import cia402 as od
 from firmware_host.can.bus import BusUnavailable, open_bus

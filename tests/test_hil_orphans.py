@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from fleet_helpers import ROBOT_FILE, SITE_FILE, START_M, TRUCK_FILES
+from helpers.fleet import ROBOT_FILE, SITE_FILE, START_M, TRUCK_FILES
 
 PARENT = """
 import json, os, sys, threading, time

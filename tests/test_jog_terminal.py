@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from coordinator_helpers import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer, wait_for
+from helpers.coordinator import ROBOT_FILE, SITE_NAME, ServiceProcess, TruckPeer
+from helpers.waiting import wait_for
 
 from coordinator.cli.jog import REQUEST_S, decode_keys
 from coordinator.client import CoordinatorClient

@@ -6,7 +6,7 @@ import re
 
 import numpy as np
 import pytest
-from geometry_helpers import sew_points
+from helpers.geometry import sew_points
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomli_w
-from geometry_helpers import EXAMPLES, example_data
+from helpers.geometry import EXAMPLES, example_data
 
 from coordinator.errors import InputError
 from coordinator.model.robot import Robot, load_robot, parse_robot, robot_to_dict, save_robot

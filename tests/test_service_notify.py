@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import tomli_w
-from truck_helpers import hil_truck, make_config, truck_dict
+from helpers.truck import hil_truck, make_config, truck_dict
 
 from firmware_host.runtime.sdnotify import ServiceNotifier
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from geometry_helpers import edited, sew_points
+from helpers.geometry import edited, sew_points
 from scipy.optimize import linprog
 
 from coordinator.model.robot import GRAVITY_MPS2, Robot

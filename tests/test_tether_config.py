@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from truck_helpers import ROOT, make_config
+from helpers.truck import ROOT, make_config
 
 from firmware_host.config import TruckConfigError, load_truck_config
 

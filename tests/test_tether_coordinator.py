@@ -12,7 +12,8 @@ import threading
 from pathlib import Path
 
 import pytest
-from coordinator_helpers import ROBOT_FILE, SITE_FILE, SITE_NAME, wait_for
+from helpers.coordinator import ROBOT_FILE, SITE_FILE, SITE_NAME
+from helpers.waiting import wait_for
 
 from coordinator.cli.fleet import format_status
 from coordinator.errors import InputError
@@ -67,7 +68,7 @@ class TetherPeer:
             self.session.put(self._keys("presence"), self.outbox.pack(self._keys("presence"),
                                                                       p.Presence(AGENT, [limits], 0.2)))
             telemetry = p.WinchTelemetry("tether", self.length_m, self.rate_mps, self.tension_n, "operation_enabled",
-                                         self.homed, self.fault)
+                                         p.RUNNING_MODE, self.homed, self.fault)
             self.session.put(self._keys("telemetry"), self.outbox.pack(self._keys("telemetry"),
                                                                        p.Telemetry(AGENT, [telemetry])))
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from truck_helpers import wait_for
+from helpers.waiting import wait_for
 
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import GRAVITY_MPS2

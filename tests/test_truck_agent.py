@@ -13,7 +13,8 @@ from pathlib import Path
 
 import can
 import pytest
-from truck_helpers import ROOT, CosineMove, WorldProcess, hil_truck, make_config, wait_for, write_truck_file
+from helpers.truck import ROOT, CosineMove, WorldProcess, hil_truck, make_config, write_truck_file
+from helpers.waiting import wait_for
 
 from firmware_host.agent import TruckAgent
 from firmware_host.can import cia402 as od

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 
 import pytest
-from truck_helpers import write_truck_file
+from helpers.truck import write_truck_file
 
 from coordinator.cli.main import run
 from hil.agent import main as agent_main

@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 
 import pytest
-from truck_helpers import ROOT, make_config, truck_dict
+from helpers.truck import ROOT, make_config, truck_dict
 
 from firmware_host.config import TruckConfigError, load_truck_config
 

@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from truck_helpers import CosineMove, hil_truck, make_config, wait_for
+from helpers.truck import CosineMove, hil_truck, make_config
+from helpers.waiting import wait_for
 
 from firmware_host.can import cia402 as od
 from firmware_host.can.drive import DriveError

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import can
 import pytest
-from truck_helpers import ROOT, WorldProcess, wait_for, write_truck_file
+from helpers.truck import ROOT, WorldProcess, write_truck_file
+from helpers.waiting import wait_for
 
 from firmware_host.agent import TruckAgent
 from firmware_host.can.bus import BulkSlcanBus, open_bus

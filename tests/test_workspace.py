@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 
 import numpy as np
 import pytest
-from geometry_helpers import EXAMPLES, edited, example_data, raised_pole, sew_points
+from helpers.geometry import EXAMPLES, edited, example_data, raised_pole, sew_points
 from matplotlib.figure import Figure
 
 from coordinator.errors import InputError

@@ -11,7 +11,7 @@ import numpy as np
 from coordinator.model.robot import Robot, load_robot, parse_robot, robot_to_dict
 from coordinator.model.statics import equilibrium_feasible
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def example_data(name: str) -> dict[str, Any]:

@@ -37,7 +37,7 @@ from hil.fleet import (
 )
 from hil.physics.measure import Deviation, PlantLog, deviation_stats
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES = ROOT / "examples"
 ROBOT_FILE = EXAMPLES / "paper-triangle.toml"
 SITE_FILE = EXAMPLES / "site-paper.toml"

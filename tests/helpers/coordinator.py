@@ -17,7 +17,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,23 +31,11 @@ from firmware_host.control.playback import PlaybackError, TrajectoryPlayback
 from firmware_host.runtime.clock import Clock
 from firmware_host.wire.key_file import Keyring
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SITE_FILE = ROOT / "examples" / "site-paper.toml"
 ROBOT_FILE = ROOT / "examples" / "paper-triangle.toml"
 SITE_NAME = "paper-example"
 READY_TIMEOUT_S = 30.0
-
-
-def wait_for(condition: Callable[[], object], timeout_s: float, what: str, period_s: float = 0.02) -> object:
-    """Poll ``condition`` until it returns something truthy; AssertionError naming ``what`` on timeout."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = condition()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(period_s)
 
 
 class ServiceProcess:
@@ -225,7 +212,8 @@ class TruckPeer:
             for name, (_, tension) in self.winches.items():
                 length_m, rate_mps, authority_s = self._winch_state(name)
                 winches.append(p.WinchTelemetry(name, length_m, rate_mps, tension * self.tension_scale.get(name, 1.0),
-                                                "operation_enabled", self.homed, authority_until_s=authority_s))
+                                                "operation_enabled", p.RUNNING_MODE, self.homed,
+                                                authority_until_s=authority_s))
             with self._lock:
                 move_id = next((playback.move_id for playback in self.playbacks.values()), "")
                 if not self.follow and self._granted is not None:

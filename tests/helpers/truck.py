@@ -12,7 +12,6 @@ import math
 import os
 import subprocess
 import sys
-import time
 import tomllib
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -23,7 +22,7 @@ from firmware_host.config import TruckConfig, parse_truck_config
 from firmware_host.control.setpoints import Setpoint
 from hil.world import World
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "truck-t1.toml"
 EDS = ROOT / "hil" / "drives" / "rdcr_drive.eds"
 _channels = itertools.count()
@@ -82,18 +81,6 @@ class CosineMove:
         w = math.pi / self.duration_s
         return Setpoint(self.start_m + self.distance_m * (1 - math.cos(math.pi * tau)) / 2,
                         self.distance_m * w * math.sin(math.pi * tau) / 2)
-
-
-def wait_for(predicate: Callable[[], Any], timeout_s: float = 5.0, what: str = "condition") -> Any:
-    """Poll ``predicate`` until truthy (returned) or fail after ``timeout_s``."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.005)
 
 
 @contextlib.contextmanager
