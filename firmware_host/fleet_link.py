@@ -155,8 +155,7 @@ class TruckFleetLink:
             fault = "estop: latched until reset"
         return p.WinchTelemetry(
             status.winch, status.length_m, status.speed_mps, status.tension_n,
-            status.drive_state if status.mode == "running" else f"{status.drive_state} ({status.mode})",
-            status.homed, fault, playback.authority_until_s if playback else None,
+            status.drive_state, status.mode, status.homed, fault, playback.authority_until_s if playback else None,
         )
 
     def _publish_telemetry(self) -> None:

@@ -47,11 +47,6 @@ def assert_still(run: FleetRun, position_m: np.ndarray, hold_s: float = 1.0) -> 
     assert np.linalg.norm(run.fleet.plant_position_m() - position_m) < 1e-3
 
 
-def not_running_mode(drive_state: str) -> str | None:
-    """The executor mode a telemetry drive_state names when the winch is not running, e.g. "DISABLED (off)"."""
-    return drive_state[drive_state.index("(") + 1:-1] if drive_state.endswith(")") else None
-
-
 def drive_counts(run: FleetRun, truck: str) -> int:
     return run.fleet.drive_report(truck, "w1")["position_counts"]
 
@@ -218,7 +213,7 @@ class TestSharedFleet:
         # The coordinator forgets the fault at once, but t3 takes a few tenths of a second to re-enable: it
         # must not read as ready before then (a move started meanwhile is refused by t3 and stopped).
         data = wait_status(run.client, lambda d: d["ready"], 30.0, "ready after the reset", period_s=0.01)
-        assert all(not_running_mode(winch_of(data, t)["drive_state"]) is None for t in CLOCK_OFFSETS_S), data
+        assert all(winch_of(data, t)["mode"] == p.RUNNING_MODE for t in CLOCK_OFFSETS_S), data
         assert data["faults"] == [] and all_homed(data)
         assert run.fleet.drive_report("t3", "w1")["fault_code"] == 0
 

@@ -51,7 +51,8 @@ EVERY_MESSAGE = [
     p.Hold(winch="tether"),
     p.SetModel(robot_hash=HASH),
     p.Presence(truck="t1", winches=[p.WinchLimits("w1", 1.0, 80.0, 0.5, 1.0, 20.0, 4000.0)], robot_hash=HASH),
-    p.Telemetry(truck="t1", winches=[p.WinchTelemetry("w1", 10.0, 0.1, 350.0, "operation_enabled", True, "", 1001.0)],
+    p.Telemetry(truck="t1", winches=[p.WinchTelemetry("w1", 10.0, 0.1, 350.0, "operation_enabled", "running", True, "",
+                                                      1001.0)],
                 move_id="m1"),
     p.Fault(truck="t1", winch="w1", code="following_error", message="following error 12 mm"),
     p.ClockRequest(t1_s=5.0),
@@ -117,7 +118,7 @@ def test_non_finite_values_are_refused_when_building(bad):
     with pytest.raises(ValueError, match=r"rates_mps\[1\] is not a finite number"):
         chunk(rates_mps=[0.1, bad, 0.1])
     with pytest.raises(ValueError, match="tension_n is not a finite number"):
-        p.Telemetry(truck="t1", winches=[p.WinchTelemetry("w1", 1.0, 0.0, bad, "x", True)])
+        p.Telemetry(truck="t1", winches=[p.WinchTelemetry("w1", 1.0, 0.0, bad, "x", "off", True)])
 
 
 def test_chunk_shape_is_checked():
@@ -294,6 +295,22 @@ def test_wrong_version_and_wrong_type_rejected():
     header = p.Header(p.PROTOCOL_VERSION + 1, "coordinator", 7, 1, rig.clock())
     rig.check(signed_raw_body(rig, p.to_builtins(p.EStop()), header), p.Reason.WRONG_VERSION)
     rig.check(rig.send(p.StatusRequest()), p.Reason.WRONG_TYPE)
+
+
+def test_previous_protocol_version_refused_by_both_sides():
+    """A version-1 side and a version-2 side refuse each other's payloads, naming both versions."""
+    assert p.PROTOCOL_VERSION == 2
+    rig = Rig()
+    old_header = p.Header(1, "t1", 7, 1, rig.clock())
+    old_report = msgspec.msgpack.encode(p.Envelope(msgspec.Raw(msgspec.msgpack.encode(old_header)),
+                                                   msgspec.Raw(msgspec.msgpack.encode(p.EStop()))))
+    with pytest.raises(p.ProtocolError) as error:
+        p.unpack(old_report, KEY)
+    assert error.value.reason == p.Reason.WRONG_VERSION
+    assert str(error.value) == "wrong_version: protocol version 1 from t1, expected 2"
+    old_command = signed_raw_body(rig, p.to_builtins(p.EStop()), p.Header(1, "coordinator", 7, 1, rig.clock()))
+    verdict = rig.check(old_command, p.Reason.WRONG_VERSION)
+    assert verdict.detail == "protocol version 1 from coordinator, expected 2"
 
 
 def test_verifier_accepts_zenoh_bytes_and_counts_every_outcome():

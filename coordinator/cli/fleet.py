@@ -335,7 +335,7 @@ def format_status(status: dict[str, Any]) -> str:
              f"e-stop {'LATCHED: ' + status['estop_reason'] if status['estop_latched'] else 'clear'}  "
              f"ready {'yes' if status['ready'] else 'no'}"]
     header = (f"{'truck':<8}{'present':<9}{'offset ms':>10}{'unc ms':>8}{'age ms':>8}  {'winch':<6}{'length m':>10}"
-              f"{'rate m/s':>10}{'tension N':>11}  {'state':<20}{'homed':<6}{'auth s':>7}  fault")
+              f"{'rate m/s':>10}{'tension N':>11}  {'mode':<16}{'drive':<20}{'homed':<6}{'auth s':>7}  fault")
     lines += ["", header]
     for truck in status["trucks"]:
         offset, uncertainty = truck["clock_offset_s"], truck["clock_uncertainty_s"]
@@ -348,7 +348,7 @@ def format_status(status: dict[str, Any]) -> str:
             # An unhomed winch's length has no reference yet: not shown as if it were one.
             length = f"{winch['length_m']:>10.3f}" if winch["homed"] else f"{'-':>10}"
             lines.append(base + f"{winch['winch']:<6}{length}{winch['rate_mps']:>10.3f}"
-                                f"{winch['tension_n']:>11.1f}  {winch['drive_state'][:19]:<20}"
+                                f"{winch['tension_n']:>11.1f}  {winch['mode'][:15]:<16}{winch['drive_state'][:19]:<20}"
                                 f"{'yes' if winch['homed'] else 'NO':<6}{_number(winch['authority_left_s'], '.2f'):>7}"
                                 f"  {winch['fault']}")
             base = " " * len(base)

@@ -533,7 +533,7 @@ class Coordinator:
                 if winch.authority_until_s is not None and truck_now is not None:
                     left = winch.authority_until_s - truck_now
                 winches.append({"winch": winch.winch, "length_m": winch.length_m, "rate_mps": winch.rate_mps,
-                                "tension_n": winch.tension_n, "drive_state": winch.drive_state,
+                                "tension_n": winch.tension_n, "drive_state": winch.drive_state, "mode": winch.mode,
                                 "homed": winch.homed, "fault": winch.fault, "authority_left_s": left})
             trucks.append({
                 "name": view.name, "present": view.present, "absent_reason": view.absent_reason,

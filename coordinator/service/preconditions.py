@@ -13,6 +13,7 @@ from coordinator.service.estimator import Estimator
 from coordinator.service.estop_latch import EStopLatch
 from coordinator.service.fleet_link import FleetLink
 from coordinator.service.tether import TetherControl
+from firmware_host import wire as p
 
 
 class Preconditions:
@@ -104,10 +105,9 @@ class Preconditions:
             winch = views[pair.truck].winch(pair.winch)
             if views[pair.truck].present and winch is not None and not winch.homed:
                 problems.append(f"pair {pair.key}: winch not homed")
-            elif views[pair.truck].present and winch is not None and winch.drive_state.endswith(")"):
-                # The truck names the executor's mode when it is not running, e.g. "... (releasing brake)"
-                # while it re-enables after a reset: its trajectories would be refused.
-                problems.append(f"pair {pair.key}: winch not running ({winch.drive_state})")
+            elif views[pair.truck].present and winch is not None and winch.mode != p.RUNNING_MODE:
+                # E.g. "releasing brake" while it re-enables after a reset: its trajectories would be refused.
+                problems.append(f"pair {pair.key}: winch not running ({winch.mode}, drive {winch.drive_state})")
         if self.estimator.latest() is None:
             problems.append(f"no position estimate: {self.estimator.error}")
         return problems

@@ -73,7 +73,8 @@ def _measures_tension(telemetry: p.WinchTelemetry) -> bool:
     fault): on its brake, faulted or homing it reads ~0 whatever hangs on the tether. Before homing the
     free length, hence the drum's layer radius, is unknown: the torque-to-tension factor may be off by the
     drum's whole layer build-up (17 % on the example drum), so an unhomed winch measures nothing."""
-    enabled = telemetry.drive_state.replace("_", " ").upper() == "OPERATION ENABLED"
+    enabled = (telemetry.mode == p.RUNNING_MODE
+               and telemetry.drive_state.replace("_", " ").upper() == "OPERATION ENABLED")
     return enabled and telemetry.homed and not telemetry.fault and math.isfinite(telemetry.tension_n)
 
 
@@ -158,7 +159,7 @@ class TetherControl:
                 payload = _Payload(carrying, kg, "tension")
             elif payload.source == "tension" or payload.source.startswith("last known"):
                 why = ("telemetry stale" if telemetry is None else "winch not homed" if not telemetry.homed
-                       else f"winch {telemetry.drive_state}, not holding the load")
+                       else f"winch {telemetry.mode}, drive {telemetry.drive_state}, not holding the load")
                 payload = _Payload(payload.carrying, payload.payload_kg, f"last known ({why})")
         base = self._robot()
         with self._lock:

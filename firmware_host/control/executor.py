@@ -25,6 +25,7 @@ from firmware_host.can.drive import DriveError, DriveLink, Feedback
 from firmware_host.control.guards import Trip, WinchGuards
 from firmware_host.control.homing_state import HomingRecord, HomingStore, check_homing
 from firmware_host.control.setpoints import RampLimits, RampSource, Setpoint, SetpointSource
+from firmware_host.wire.messages import RUNNING_MODE
 
 log = logging.getLogger(__name__)
 
@@ -40,11 +41,13 @@ class MotionRefused(RuntimeError):
 
 
 class Mode(enum.Enum):
+    """What the executor does; its value is the ``mode`` of the winch's telemetry (``WinchTelemetry.mode``)."""
+
     OFF = "off"
     RESETTING = "resetting"
     ENABLING = "enabling"
     RELEASING = "releasing brake"
-    RUNNING = "running"
+    RUNNING = RUNNING_MODE  # "running": the only mode that follows trajectories and jogs
     HOMING = "homing"
     QUICK_STOPPING = "quick stopping"
     BRAKING = "braking"

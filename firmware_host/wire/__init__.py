@@ -50,6 +50,7 @@ from firmware_host.wire.messages import MAX_CHUNK_SAMPLES as MAX_CHUNK_SAMPLES
 from firmware_host.wire.messages import OPERATOR_WINDOW_S as OPERATOR_WINDOW_S
 from firmware_host.wire.messages import PROTOCOL_VERSION as PROTOCOL_VERSION
 from firmware_host.wire.messages import QUICK_STOP_LEAD_S as QUICK_STOP_LEAD_S
+from firmware_host.wire.messages import RUNNING_MODE as RUNNING_MODE
 from firmware_host.wire.messages import STOP_LEAD_S as STOP_LEAD_S
 from firmware_host.wire.messages import AnyMessage as AnyMessage
 from firmware_host.wire.messages import Auth as Auth

@@ -15,7 +15,10 @@ import msgspec
 
 from firmware_host.wire.key_expressions import NAME
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: WinchTelemetry.mode (the executor's mode, out of drive_state)
+# ``WinchTelemetry.mode`` of a winch that follows trajectories and jogs (the truck executor's ``Mode.RUNNING``);
+# any other mode (off, enabling, releasing brake, homing, ...) is a winch that is not running.
+RUNNING_MODE = "running"
 # A pull-in ends authority this long after it is decided: the coordinator's of the trucks it can reach, and
 # a truck's own when its link to the coordinator closes (the coordinator pulls the others in at the same
 # moment, seeing that truck's token vanish), so both sides ramp from about the same instant.
@@ -240,6 +243,7 @@ class WinchTelemetry(_Finite):
     rate_mps: float
     tension_n: float  # pair tension (both cables)
     drive_state: str  # CiA 402 state name, e.g. "operation_enabled"
+    mode: str  # the truck executor's mode, e.g. "running" (RUNNING_MODE), "off", "releasing brake", "homing"
     homed: bool
     fault: str = ""  # "" when none
     authority_until_s: float | None = None  # truck clock; None without authority
