@@ -83,3 +83,12 @@ def test_no_import_cycle() -> None:
                 chain = graph.find_shortest_chain(importer=imported, imported=module)
                 cycles.append(" -> ".join([module, *chain]))
     assert not cycles, "import cycles:\n" + "\n".join(sorted(set(cycles)))
+
+
+def test_every_module_imports() -> None:
+    """The fast tier loads every module of the three packages, whichever tests it runs."""
+    import importlib
+
+    for module in sorted(_modules()):
+        if not module.endswith("__main__"):
+            importlib.import_module(module)
