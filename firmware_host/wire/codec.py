@@ -1,11 +1,8 @@
 """Encoding and decoding of wire payloads: the envelope, the header sequence, the MAC.
 
-The one contract between the coordinator and the truck agents (docs/protocol.md is its reference for
-clients in any language). Every payload is a msgpack map ``{"header", "body", "auth"}``: ``header`` is a
-``Header`` (version, sender, epoch, seq, time_s), ``body`` one message tagged by its ``type`` field,
-``auth`` null or ``{"key_id", "mac"}``, an HMAC-SHA256 over the key expression, key id and the exact
-header and body bytes (``mac_input``). Commands to a truck must be signed; a truck checks them with a
-``CommandVerifier``, which never raises and counts every rejection by reason.
+A payload is a msgpack ``Envelope`` of the exact header and body bytes and an optional ``Auth``; the MAC
+(``compute_mac``) covers the key expression, key id, header and body (``mac_input``). ``Outbox`` packs
+a sender's messages; ``unpack`` decodes without checking a signature (commands go through the verifier).
 """
 
 from __future__ import annotations
