@@ -59,7 +59,7 @@ import numpy as np
 from benchmarks.common import write_results
 from coordinator.client import CoordinatorClient
 from coordinator.model.robot import load_robot
-from coordinator.motion.path_runner import MotionConfig
+from coordinator.motion.path_runner import MotionConfig, MoveState
 from coordinator.service.clocks import request_clock_sample
 from coordinator.zenoh_session import open_session
 from firmware_host import wire as p
@@ -201,9 +201,9 @@ class FleetBench:
             reply, round_trip_s = self._start(target, speed_mps)
             if event is None:
                 break
-            data = wait_status(self.client, lambda d: d["move"]["state"] != "running"
+            data = wait_status(self.client, lambda d: d["move"]["state"] != MoveState.RUNNING
                                or d["move"]["progress"] >= STOP_AT_PROGRESS, 30.0, "mid-cruise", period_s=0.01)
-            if data["move"]["state"] == "running":
+            if data["move"]["state"] == MoveState.RUNNING:
                 break
             self.notes.append(f"{kind}: move stopped before the event ({data['move']['reason']}); tried again")
             wait_move_end(self.client, reply.move_id, 60.0)

@@ -46,6 +46,7 @@ import tomli_w
 
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import Robot, load_robot
+from coordinator.motion.path_runner import MoveState
 from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file
 from firmware_host.wire.transport import free_tcp_endpoint
@@ -324,7 +325,7 @@ StatusCondition = Callable[[dict[str, Any]], Any]
 # Refusals a loaded machine causes now and then; a later attempt may pass (anything else is final).
 TIMING_REFUSALS = ("clock uncertainty", "clock not synchronised", "first chunks took", "telemetry",
                    "is moving at", "no position estimate")
-MOVE_END_STATES = ("stopped", "done", "failed")
+MOVE_END_STATES = (MoveState.STOPPED, MoveState.DONE, MoveState.FAILED)
 # Guards that a stall of a loaded machine (the world process or an agent starved for a few tenths of a
 # second) trips: right to trip, but not what a test or benchmark of something else is about.
 STALL_FAULTS = ("heartbeat", "following_error", "clock uncertainty", "telemetry", "missing_tpdo", "reset_failed")

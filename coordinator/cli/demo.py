@@ -30,6 +30,7 @@ from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError, Refusal
 from coordinator.model.robot import load_robot
 from coordinator.model.site import load_site
+from coordinator.motion.path_runner import MoveState
 from firmware_host import wire as p
 from firmware_host.wire.key_file import load_keyring
 from hil.physics.measure import PlantLog, deviation_stats, distance_to_polyline
@@ -112,7 +113,7 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
                 raise Refusal(f"demo: scan refused: {reply.message}")
             began = time.monotonic()
             move = wait_move_end(client, reply.move_id, 300.0, live)
-            if move["state"] != "done":
+            if move["state"] != MoveState.DONE:
                 raise Refusal(f"demo: the scan ended {move['state']}: {move['reason']}")
             duration_s = time.monotonic() - began
             show(format_status(client.request(p.StatusRequest()).data))

@@ -47,7 +47,6 @@ from firmware_host import wire as p
 from firmware_host.wire.key_file import KeyFileError, Keyring, load_keyring
 
 _WAIT_POLL_S = 0.2
-_ACTIVE_MOVE_STATES = ("running", "stopping")
 
 
 # ------------------------------------------------------------------------------------ arguments
@@ -216,6 +215,8 @@ def _jog(args: argparse.Namespace) -> CommandResult:
 
 
 def _start_move(args: argparse.Namespace, body: msgspec.Struct) -> CommandResult:
+    from coordinator.motion.path_runner import MoveState  # here: the planner's import slows every other command
+
     with client_from_args(args) as client:
         reply = checked(client.request(body))
         if not args.wait:
@@ -223,18 +224,20 @@ def _start_move(args: argparse.Namespace, body: msgspec.Struct) -> CommandResult
         move = wait_for_move(client, reply.move_id)
     payload = {**p.to_builtins(reply), "move": move}
     text = f"{reply.message}\nmove {reply.move_id} {move['state']}: {move['reason']}"
-    return CommandResult(payload, text, exit_code=0 if move["state"] == "done" else 3)
+    return CommandResult(payload, text, exit_code=0 if move["state"] == MoveState.DONE else 3)
 
 
 def wait_for_move(client: CoordinatorClient, move_id: str) -> dict[str, Any]:
     """Poll status until move ``move_id`` has ended; its final status. Ctrl-C stops the move, then exits."""
+    from coordinator.motion.path_runner import ACTIVE_STATES  # here: the planner's import slows other commands
+
     try:
         while True:
             status = checked(client.request(p.StatusRequest())).data
             move = status.get("move") or {}
             if move.get("move_id") != move_id:
                 return {"move_id": move_id, "state": "unknown", "reason": "the coordinator no longer reports it"}
-            if move["state"] not in _ACTIVE_MOVE_STATES:
+            if move["state"] not in ACTIVE_STATES:
                 return move
             time.sleep(_WAIT_POLL_S)
     except KeyboardInterrupt:

@@ -33,6 +33,7 @@ The protocol's semantics (``firmware_host.control.playback`` implements the truc
 
 from __future__ import annotations
 
+import enum
 import logging
 import secrets
 import threading
@@ -51,8 +52,18 @@ from firmware_host.wire.timescale import latest_authority_s, ramp_extent_s
 
 log = logging.getLogger(__name__)
 
-RUNNING, STOPPING, STOPPED, DONE, FAILED = "running", "stopping", "stopped", "done", "failed"
-ACTIVE_STATES = (RUNNING, STOPPING)
+
+class MoveState(enum.StrEnum):
+    """The state of a move; its value is the move's ``state`` in status replies."""
+
+    RUNNING = "running"  # streamed and granted authority
+    STOPPING = "stopping"  # authority pulled in or lapsed: every truck ramps to rest
+    STOPPED = "stopped"  # the ramp of a pulled-in or lapsed authority is over
+    DONE = "done"  # every truck finished and the end-effector arrived at the target
+    FAILED = "failed"  # not started, or the end-effector did not settle at the target
+
+
+ACTIVE_STATES = (MoveState.RUNNING, MoveState.STOPPING)  # a move in these states holds the fleet
 
 
 class TruckLink(Protocol):
@@ -108,7 +119,7 @@ class Move:
     chunks: dict[str, list[TrajectoryChunk]]  # pair key -> every chunk, truck clock
     sent_chunks: int = 0  # chunks sent so far (the same count for every pair)
     authority_s: float | None = None  # T_a granted (coordinator clock)
-    state: str = RUNNING
+    state: MoveState = MoveState.RUNNING
     reason: str = ""
     ended_s: float | None = None
     quick: bool = False  # pulled in with the plan's quick ramp (e-stop, fault)
@@ -152,7 +163,7 @@ class Move:
         """Plain data for status replies."""
         return {
             "move_id": self.move_id,
-            "state": self.state,
+            "state": self.state.value,
             "reason": self.reason,
             "progress": self.progress(now_s),
             "duration_s": self.plan.duration_s,
@@ -234,7 +245,7 @@ class MoveRunner:
                 self.fleet.send(truck, Stop(move.move_id, reason))
             except (RuntimeError, KeyError) as error:
                 log.warning("move %s: Stop to %s not sent: %s", move.move_id, truck, error)
-        self._end(move, FAILED, f"not started: {reason}", self.clock())
+        self._end(move, MoveState.FAILED, f"not started: {reason}", self.clock())
         raise Refusal(f"move {move.move_id} not started: {reason}")
 
     def _stream(self, move: Move, authority_s: float, ahead_s: float | None = None) -> None:
@@ -284,7 +295,7 @@ class MoveRunner:
             if move is None:
                 return
             now = self.clock()
-            if move.state == RUNNING:
+            if move.state is MoveState.RUNNING:
                 if problems:
                     self.pull_in("; ".join(problems), not_before_s=not_before_s, quick=quick)
                 elif move.fully_granted():
@@ -293,7 +304,7 @@ class MoveRunner:
                     unconfirmed = self._unconfirmed(move)
                     why = (f"truck {', '.join(unconfirmed)} did not confirm it" if unconfirmed
                            else "coordinator late")
-                    self._end(move, STOPPING, f"authority lapsed before it could be extended ({why})", now)
+                    self._end(move, MoveState.STOPPING, f"authority lapsed before it could be extended ({why})", now)
                 elif now - self._last_grant_s >= self.config.authority_period_s and not self._unconfirmed(move):
                     try:
                         self._stream(move, now + self.config.authority_horizon_s)
@@ -301,8 +312,8 @@ class MoveRunner:
                     except (RuntimeError, KeyError) as error:  # a truck's clock lost between the checks
                         self.pull_in(f"could not stream to every truck: {error}")
             finish_s = move.authority_s + move.ramp_s + self.config.finish_margin_s if move.authority_s else now
-            if move.state == STOPPING and now >= finish_s:
-                move.state = STOPPED
+            if move.state is MoveState.STOPPING and now >= finish_s:
+                move.state = MoveState.STOPPED
 
     def check_arrival(self, position_m: np.ndarray | None) -> None:
         """Mark a running move done (or failed) from the estimated position, once every truck has finished it.
@@ -313,20 +324,20 @@ class MoveRunner:
         with self._lock:
             move = self._move
             now = self.clock()
-            if move is None or move.state != RUNNING or move.authority_s is None:
+            if move is None or move.state is not MoveState.RUNNING or move.authority_s is None:
                 return
             finish_s = max(move.end_s, move.authority_s + move.ramp_s) + self.config.finish_margin_s
             if now < finish_s:
                 return
             miss_m = np.inf if position_m is None else float(np.linalg.norm(position_m - move.target_m))
             if miss_m <= self.config.arrival_tolerance_m:
-                move.state, move.ended_s = DONE, now
+                move.state, move.ended_s = MoveState.DONE, now
                 move.reason = f"arrived within {miss_m * 1e3:.0f} mm of the target"
             elif now > finish_s + self.config.settle_timeout_s:
                 where = "no position estimate" if position_m is None else f"{miss_m:.3f} m from the target"
-                move.state, move.ended_s = FAILED, now
+                move.state, move.ended_s = MoveState.FAILED, now
                 move.reason = f"trajectory ended {now - move.end_s:.1f} s ago but the end-effector is {where}"
-            if move.state != RUNNING:
+            if move.state is not MoveState.RUNNING:
                 log.info("move %s %s: %s", move.move_id, move.state, move.reason)
 
     def pull_in(self, reason: str, not_before_s: float | None = None, *, quick: bool = False) -> str:
@@ -342,7 +353,7 @@ class MoveRunner:
         with self._lock:
             move = self._move
             now = self.clock()
-            if move is None or move.state != RUNNING:
+            if move is None or move.state is not MoveState.RUNNING:
                 return "no move running"
             unreachable = []
             if move.authority_s is not None and move.authority_s <= now:
@@ -359,13 +370,13 @@ class MoveRunner:
                     until_s = min(until_s, move.authority_s)
                 unreachable = self._send_authority(move, until_s)
                 move.authority_s = until_s
-            self._end(move, STOPPING, reason, now)
+            self._end(move, MoveState.STOPPING, reason, now)
             if unreachable:
                 text += f"; could not reach {', '.join(unreachable)}"
             log.warning("%s", text)
             return text
 
-    def _end(self, move: Move, state: str, reason: str, now_s: float) -> None:
+    def _end(self, move: Move, state: MoveState, reason: str, now_s: float) -> None:
         move.state, move.reason, move.ended_s = state, reason, now_s
 
 
