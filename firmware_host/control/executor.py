@@ -22,7 +22,7 @@ from collections.abc import Callable
 from firmware_host.can import cia402 as od
 from firmware_host.can.cia402 import State
 from firmware_host.can.drive import DriveError, DriveLink, Feedback
-from firmware_host.control.guards import Trip, WinchGuards
+from firmware_host.control.guards import Reaction, Trip, WinchGuards
 from firmware_host.control.homing_state import HomingRecord, HomingStore, check_homing
 from firmware_host.control.setpoints import RampLimits, RampSource, Setpoint, SetpointSource
 from firmware_host.wire.messages import RUNNING_MODE
@@ -53,13 +53,21 @@ class Mode(enum.Enum):
     BRAKING = "braking"
 
 
+class HomingPhase(enum.StrEnum):
+    """Where a homing run is (in ``Mode.HOMING``)."""
+
+    CONFIGURING = "configuring"  # SDO job: offset, method, speeds, the homing mode
+    SEARCHING = "searching"  # the drive runs its homing method
+    FINISHING = "finishing"  # SDO job: back to CSP and, on success, the position reference saved
+
+
 @dataclasses.dataclass(frozen=True)
 class Fault:
     """A latched fault: the guard that fired, why, the reaction taken and when (agent clock)."""
 
     guard: str
     reason: str
-    reaction: str
+    reaction: Reaction
     t_s: float
 
 
@@ -92,6 +100,8 @@ class WinchExecutor:
         self._sdo = sdo_worker
         self._now = now
         self.guards = WinchGuards(self.winch, self.model)
+        # The truck file's reaction of each guard (checked against the enum now, not when a guard trips).
+        self._reactions = {guard: Reaction(name) for guard, name in self.winch.reactions.items()}
         self._cond = threading.Condition(threading.RLock())
         self.mode = Mode.OFF
         self.fault: Fault | None = None
@@ -106,7 +116,7 @@ class WinchExecutor:
         self._mode_since_s = 0.0
         self._error: str | None = None
         self._homing_started_seq = 0
-        self._homing_phase = "configuring"
+        self._homing_phase = HomingPhase.CONFIGURING
         self._homing_success = False
         self._unhomed_anchor_m: float | None = None
         self._brake_retries = 0  # unconfirmed brake engagements in a row (logged at 1, 2, 4, 8, ...)
@@ -281,7 +291,7 @@ class WinchExecutor:
             self._error = None
             self.homed, self.unhomed_reason = False, "homing in progress"
             self._set_mode(Mode.HOMING)
-            self._homing_phase = "configuring"
+            self._homing_phase = HomingPhase.CONFIGURING
             self._job = self._sdo.submit(self._configure_homing)
         self._wait(lambda: self.mode is not Mode.HOMING, timeout_s + 1.0, "homing")
         with self._cond:
@@ -349,18 +359,18 @@ class WinchExecutor:
         if self.fault is not None:
             log.debug("winch %s: further trip while faulted: %s", self.winch.name, trip.reason)
             return
-        reaction = self.winch.reactions.get(trip.guard, "brake_disable")
+        reaction = self._reactions.get(trip.guard, Reaction.BRAKE_DISABLE)
         if trip.guard in _TORQUELESS_GUARDS:
-            reaction = "brake_disable"  # the drive has no torque left: only the brake holds the load
+            reaction = Reaction.BRAKE_DISABLE  # the drive has no torque left: only the brake holds the load
         self.fault = Fault(trip.guard, trip.reason, reaction, t_s)
         if self._fault_latched is not None:
             self._fault_latched.set()
         log.warning("winch %s: FAULT %s -> %s: %s", self.winch.name, trip.guard, reaction, trip.reason)
         if self.mode is Mode.OFF or self.mode is Mode.RESETTING:
             self._set_mode(Mode.OFF)
-        elif reaction == "hold" and self.mode is Mode.RUNNING:
+        elif reaction is Reaction.HOLD and self.mode is Mode.RUNNING:
             self._source = self._stop_ramp(t_s)
-        elif reaction == "quick_stop" and self.mode in (Mode.RUNNING, Mode.HOMING):
+        elif reaction is Reaction.QUICK_STOP and self.mode in (Mode.RUNNING, Mode.HOMING):
             self._set_mode(Mode.QUICK_STOPPING)
         elif self.mode is not Mode.BRAKING:
             self._set_mode(Mode.BRAKING)
@@ -484,18 +494,18 @@ class WinchExecutor:
 
     def _step_homing(self, fb: Feedback, t_s: float, elapsed: float) -> int:
         phase = self._homing_phase
-        if phase in ("configuring", "finishing"):
+        if phase in (HomingPhase.CONFIGURING, HomingPhase.FINISHING):
             finished = self._job_finished(t_s, 0.0)
             if finished is None:
                 self._homing_started_seq = fb.sequence
                 return od.CW_ENABLE_OPERATION
-            if phase == "finishing":
+            if phase is HomingPhase.FINISHING:
                 self._end_homing(t_s, success=finished and self._homing_success)
                 return od.CW_ENABLE_OPERATION
             if not finished:
                 self._finish(t_s, success=False)
                 return od.CW_ENABLE_OPERATION
-            self._homing_phase = "searching"
+            self._homing_phase = HomingPhase.SEARCHING
             return od.CW_ENABLE_OPERATION | od.CW_HOMING_START
         if fb.sequence > self._homing_started_seq + 1:
             if fb.statusword & od.SW_HOMING_ERROR:
@@ -504,13 +514,13 @@ class WinchExecutor:
                 self._finish(t_s, success=False)
             elif fb.statusword & od.SW_HOMING_ATTAINED:
                 self._finish(t_s, success=True)
-        if elapsed > self.winch.homing.timeout_s and self._homing_phase == "searching":
+        if elapsed > self.winch.homing.timeout_s and self._homing_phase is HomingPhase.SEARCHING:
             self._error = f"winch {self.winch.name}: homing timed out after {self.winch.homing.timeout_s} s"
             self._finish(t_s, success=False)
         return od.CW_ENABLE_OPERATION | od.CW_HOMING_START
 
     def _finish(self, t_s: float, success: bool) -> None:
-        self._homing_phase, self._homing_success = "finishing", success
+        self._homing_phase, self._homing_success = HomingPhase.FINISHING, success
         self._job = self._sdo.submit(self._finish_homing, success)
 
     def _end_homing(self, t_s: float, success: bool) -> None:

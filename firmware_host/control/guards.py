@@ -10,6 +10,7 @@ truck file assigns to that guard.
 from __future__ import annotations
 
 import dataclasses
+import enum
 
 from firmware_host.can import cia402 as od
 from firmware_host.can.cia402 import State
@@ -20,6 +21,14 @@ from firmware_host.control.setpoints import Setpoint
 
 _SPEED_MARGIN = 1.05  # numerical slack on the speed and acceleration limits
 _ACCEL_MARGIN = 1.5  # sampled acceleration of a jerk-limited ramp overshoots slightly between cycles
+
+
+class Reaction(enum.StrEnum):
+    """What the executor does when a guard trips (the truck file's ``reactions`` assign one to each guard)."""
+
+    HOLD = "hold"  # stop ramp on the path, stay enabled
+    QUICK_STOP = "quick_stop"  # the drive's quick-stop ramp, then brake, then disable
+    BRAKE_DISABLE = "brake_disable"  # brake, then disable
 
 
 @dataclasses.dataclass(frozen=True)
