@@ -24,12 +24,13 @@ from firmware_host.config import TruckConfig
 from firmware_host.control.control_loop import ControlLoop, ErrorFrameListener
 from firmware_host.control.executor import Mode, WinchExecutor, WinchStatus
 from firmware_host.control.homing_state import HomingStore
+from firmware_host.errors import TruckError
 from firmware_host.runtime.clock import Clock
 from firmware_host.runtime.scheduling import realtime_threads
 
 log = logging.getLogger(__name__)
 
-class BusLost(RuntimeError):
+class BusLost(TruckError, RuntimeError):
     """The truck's CAN bus failed (adapter gone, pty closed, interface down); the message says what the host
     could not do about its drives."""
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware_host.can.cia402 import interpolation_period
+from firmware_host.errors import TruckError
 
 BUS_INTERFACES = ("virtual", "slcan", "socketcan")
 HOMING_METHODS = ("set_position", "switch")
@@ -33,7 +34,7 @@ DEFAULT_REACTIONS = {
 }
 
 
-class TruckConfigError(ValueError):
+class TruckConfigError(TruckError, ValueError):
     """The truck file is invalid; the message names the file, the winch and the field."""
 
 

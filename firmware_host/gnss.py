@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import serial
 
+from firmware_host.errors import TruckError
+
 FIX_QUALITY_NAMES = {
     0: "invalid",
     1: "GPS",
@@ -40,11 +42,11 @@ _E2 = 6.69437999014e-3
 _SECONDS_PER_DAY = 86400.0
 
 
-class NmeaError(ValueError):
+class NmeaError(TruckError, ValueError):
     """A sentence that is malformed or fails its checksum."""
 
 
-class GnssError(RuntimeError):
+class GnssError(TruckError, RuntimeError):
     """The receiver did not deliver what was asked (no port, no fix of that quality in time, stale data)."""
 
 

@@ -12,6 +12,7 @@ from can.exceptions import error_check
 from can.interfaces.slcan import slcanBus
 
 from firmware_host.config import BusConfig
+from firmware_host.errors import TruckError
 
 _SLCAN_LINE = re.compile(rb"[^\r\a]*[\r\a]")  # one reply or frame, with its terminator (OK \r, error \a)
 
@@ -51,7 +52,7 @@ class BulkSlcanBus(slcanBus):
         super().flush()
 
 
-class BusUnavailable(RuntimeError):
+class BusUnavailable(TruckError, RuntimeError):
     """The configured CAN interface cannot be used on this machine; the message says why."""
 
 

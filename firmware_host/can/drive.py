@@ -20,6 +20,7 @@ import canopen
 from firmware_host.can import cia402 as od
 from firmware_host.can.winch import CableModel
 from firmware_host.config import TruckConfig, WinchConfig
+from firmware_host.errors import TruckError
 from firmware_host.runtime.clock import Clock
 
 log = logging.getLogger(__name__)
@@ -34,7 +35,7 @@ _TPDO1 = struct.Struct("<Hih")
 _TPDO2 = struct.Struct("<iI")
 
 
-class DriveError(RuntimeError):
+class DriveError(TruckError, RuntimeError):
     """A drive did not boot, configure or answer as required; the message names winch, object, state."""
 
 

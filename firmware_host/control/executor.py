@@ -25,6 +25,7 @@ from firmware_host.can.drive import DriveError, DriveLink, Feedback
 from firmware_host.control.guards import Reaction, Trip, WinchGuards
 from firmware_host.control.homing_state import HomingRecord, HomingStore, check_homing
 from firmware_host.control.setpoints import RampLimits, RampSource, Setpoint, SetpointSource
+from firmware_host.errors import TruckError
 from firmware_host.wire.messages import RUNNING_MODE
 
 log = logging.getLogger(__name__)
@@ -36,7 +37,7 @@ _EMCY_GUARDS = {od.EMCY_STO: "sto", od.EMCY_ENCODER: "encoder_jump", od.EMCY_HEA
                 od.EMCY_FOLLOWING_ERROR: "following_error"}
 
 
-class MotionRefused(RuntimeError):
+class MotionRefused(TruckError, RuntimeError):
     """A valid request the winch cannot carry out now (faulted, unhomed, not enabled, out of range)."""
 
 

@@ -22,13 +22,14 @@ import threading
 
 from firmware_host.control.setpoints import Setpoint
 from firmware_host.control.trajectory import HermiteTrajectory
+from firmware_host.errors import TruckError
 from firmware_host.wire.timescale import catch_up_ramp_s, path_time
 
 # How late (truck clock) the first authority may arrive after the trajectory's start and still begin.
 LATE_AUTHORITY_TOLERANCE_S = 0.02
 
 
-class PlaybackError(ValueError):
+class PlaybackError(TruckError, ValueError):
     """A chunk or an authority that this playback cannot take (late, inconsistent, after a stop)."""
 
 

@@ -22,11 +22,12 @@ import math
 from collections.abc import Sequence
 
 from firmware_host.control.setpoints import Setpoint
+from firmware_host.errors import TruckError
 
 DEFAULT_MAX_GAP_STEPS = 2.0
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(TruckError, ValueError):
     """A chunk that does not continue the trajectory (overlap, gap, bad samples)."""
 
 

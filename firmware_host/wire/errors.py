@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from firmware_host.errors import TruckError
 
-class ProtocolError(ValueError):
+
+class ProtocolError(TruckError, ValueError):
     """A payload or key expression that does not follow the protocol; ``reason`` is a ``Reason`` value."""
 
     def __init__(self, reason: str, detail: str) -> None:

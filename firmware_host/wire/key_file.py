@@ -24,13 +24,15 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+from firmware_host.errors import TruckError
+
 logger = logging.getLogger(__name__)
 
 MIN_KEY_BYTES = 32
 _KEY_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,31}$")
 
 
-class KeyFileError(ValueError):
+class KeyFileError(TruckError, ValueError):
     """A key file is missing, unreadable or invalid; the message names the file and the field."""
 
 

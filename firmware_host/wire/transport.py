@@ -23,6 +23,8 @@ from typing import Any
 
 import zenoh
 
+from firmware_host.errors import TruckError
+
 log = logging.getLogger(__name__)
 
 DEFAULT_LEASE_S = 1.0
@@ -30,7 +32,7 @@ DEFAULT_CONNECT_TIMEOUT_S = 5.0
 _PROTOCOLS = ("tcp", "udp", "tls", "quic")
 
 
-class ZenohConfigError(ValueError):
+class ZenohConfigError(TruckError, ValueError):
     """An endpoint or session setting that would be unsafe or cannot work; the message names it."""
 
 
