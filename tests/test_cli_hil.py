@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -98,7 +97,8 @@ def test_the_site_workflow_from_the_command_line(fleet):
     # A move stopped from another command line stops on its path, short of its target.
     wait_ready(client)
     started = rdcr.until_accepted("move", "-1", "-1", "2.5", "--speed", "0.3")
-    time.sleep(1.5)
+    wait_status(client, lambda d: d["move"]["move_id"] == started["move_id"] and d["move"]["progress"] >= 0.2, 30.0,
+                "the move a fifth of the way")
     assert rdcr("stop", "--reason", "operator test")[0] == 0
     wait_status(client, lambda d: d["move"] and d["move"]["state"] in ("stopped", "done"), 30.0, "the stop")
     assert status(client)["move"]["move_id"] == started["move_id"]

@@ -198,7 +198,7 @@ def test_black_box_records_the_session_rotated(tmp_path: Path) -> None:
     config = make_config(tmp_path, mutate=lambda d: d.update(blackbox_max_bytes=10_000))
     with hil_truck(config) as (_, agent):
         agent.executor("w1").jog_by(0.05)
-        wait_for(agent.executor("w1").settled, 2.0, "jog")
+        wait_for(agent.executor("w1").settled, 10.0, "jog")  # ~0.5 s; a loaded 2-core machine takes longer
         wait_for(lambda: len(list((tmp_path / "blackbox").glob("t1-*.blf"))) > 2, 10.0, "rotation")
     files = list((tmp_path / "blackbox").glob("t1-*.blf"))
     ids = {msg.arbitration_id for path in files for msg in can.BLFReader(str(path))}
