@@ -30,6 +30,10 @@ from firmware_host.runtime.scheduling import realtime_threads
 
 log = logging.getLogger(__name__)
 
+BOOT_TIMEOUT_S = 2.0  # start(): each drive's boot-up and configuration
+HEALTHY_MAX_STALL_S = 0.5  # healthy(): the last control cycle at most this old
+
+
 class BusLost(TruckError, RuntimeError):
     """The truck's CAN bus failed (adapter gone, pty closed, interface down); the message says what the host
     could not do about its drives."""
@@ -101,7 +105,7 @@ class TruckAgent:
         log.error("truck %s: CAN bus lost (%s: %s)", self.config.truck_id, self._describe_bus(), self.bus_lost)
         self.loop.trip_all("bus_error", f"CAN reception failed: {self.bus_lost}")
 
-    def start(self, boot_timeout_s: float = 2.0) -> None:
+    def start(self, boot_timeout_s: float = BOOT_TIMEOUT_S) -> None:
         """Boot and configure every drive, restore homing, start the cycle. Raises DriveError."""
         for name, link in self.links.items():
             link.boot(boot_timeout_s)
@@ -116,7 +120,7 @@ class TruckAgent:
             raise KeyError(f"truck {self.config.truck_id} has no winch {winch!r}; "
                            f"known: {', '.join(self.executors)}") from None
 
-    def healthy(self, max_stall_s: float = 0.5) -> bool:
+    def healthy(self, max_stall_s: float = HEALTHY_MAX_STALL_S) -> bool:
         """True while the bus works and the control cycle runs, its last cycle at most ``max_stall_s`` old.
         A lost bus withholds systemd's watchdog ping: the service restarts and reopens the bus (a USB-CAN
         adapter plugged back in) or fails to start (exit 2, retried by systemd) until it can."""

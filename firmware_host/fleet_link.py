@@ -43,6 +43,9 @@ log = logging.getLogger(__name__)
 
 DEFAULT_TELEMETRY_PERIOD_S = 0.04
 _STOP_CHECK_S = 0.1  # the report loop notices close() within this
+STOP_MOTION_LIMIT_S = 10.0  # stop_motion() waits this long for every winch to rest on its path
+STOP_MOTION_POLL_S = 0.02  # ... checking this often
+THREAD_JOIN_LIMIT_S = 2.0  # close() waits this long for each reporting thread to end
 
 
 class TruckFleetLink:
@@ -107,7 +110,7 @@ class TruckFleetLink:
             log.warning("truck %s: coordinator lost (its liveliness token vanished): authority pulled in to "
                         "%.0f ms from now", self.truck, p.STOP_LEAD_S * 1e3)
 
-    def stop_motion(self, timeout_s: float = 10.0) -> bool:
+    def stop_motion(self, timeout_s: float = STOP_MOTION_LIMIT_S) -> bool:
         """End every move's authority now and wait until each winch rests on its path (True if it did)."""
         now_s = self.clock.now()
         with self._lock:
@@ -118,7 +121,7 @@ class TruckFleetLink:
         while self.clock.now() < deadline_s:
             if all(playback.finished(self.clock.now()) for playback in playbacks):
                 return True
-            self._stopping.wait(0.02)
+            self._stopping.wait(STOP_MOTION_POLL_S)
         log.error("truck %s: winches not at rest %.1f s after the stop", self.truck, timeout_s)
         return False
 
@@ -127,7 +130,7 @@ class TruckFleetLink:
         self._stopping.set()
         for thread in (self._thread, self._gnss_thread):
             if thread.is_alive():
-                thread.join(timeout=2.0)
+                thread.join(timeout=THREAD_JOIN_LIMIT_S)
         undeclare_all([*self._declared, *self._publishers.values()])
         self._declared.clear()
         self._publishers.clear()

@@ -26,6 +26,7 @@ from firmware_host.runtime.scheduling import enter_realtime
 log = logging.getLogger(__name__)
 
 _SPIN_S = 0.0002  # sleep until this close to the deadline, then yield-spin
+THREAD_JOIN_LIMIT_S = 2.0  # stop() waits this long for the cycle thread to end
 _GIL_SWITCH_S = 0.0002
 
 
@@ -87,7 +88,7 @@ class ControlLoop:
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout=THREAD_JOIN_LIMIT_S)
 
     def trip_all(self, guard: str, reason: str) -> None:
         """Latch a fault on every winch of this bus."""

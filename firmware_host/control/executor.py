@@ -30,6 +30,17 @@ from firmware_host.wire.messages import RUNNING_MODE
 
 log = logging.getLogger(__name__)
 
+# Waits of the API (any thread) for the cycle to get somewhere, and the cycle's own limits (loop thread).
+ENABLE_TIMEOUT_S = 3.0  # enable(): drive enabled and brake released
+DISABLE_TIMEOUT_S = 3.0  # disable(): brake engaged and torque off
+QUICK_STOP_TIMEOUT_S = 5.0  # quick_stop(): ramp, brake, torque off
+FAULT_RESET_TIMEOUT_S = 2.0  # fault_reset(): a running stop sequence to end, then the reset
+HOMING_WAIT_MARGIN_S = 1.0  # home() waits the homing timeout plus this (the SDO jobs around the search)
+API_WAIT_POLL_S = 0.05  # a waiting API call re-checks at least this often (the cycle also notifies)
+FAULT_RESET_WINDOW_S = 1.0  # the cycle pulses fault reset for this long before giving up on a drive in FAULT
+ENABLE_LIMIT_S = 1.0  # the drive must reach OPERATION ENABLED this soon after enabling starts
+QUICK_STOP_LIMIT_S = 5.0  # a quick stop goes on to braking after this long even if the drive still moves
+
 _TORQUELESS_GUARDS = ("drive_fault", "sto")
 _TORQUELESS_STATES = (State.SWITCH_ON_DISABLED.value, State.FAULT.value, "unknown (no TPDO yet)")
 # EMCY codes that name a more specific guard than "emcy"
@@ -152,7 +163,7 @@ class WinchExecutor:
                 if remaining <= 0:
                     raise DriveError(f"winch {self.winch.name}: {what} timed out after {timeout_s} s "
                                      f"(mode {self.mode.value}, drive {self._drive_state_name()})")
-                self._cond.wait(min(remaining, 0.05))
+                self._cond.wait(min(remaining, API_WAIT_POLL_S))
 
     def _require_running(self, what: str) -> None:
         if self.fault is not None:
@@ -162,7 +173,7 @@ class WinchExecutor:
             raise MotionRefused(f"winch {self.winch.name}: {what} refused: winch is {self.mode.value}, "
                                 "not enabled")
 
-    def enable(self, timeout_s: float = 3.0) -> None:
+    def enable(self, timeout_s: float = ENABLE_TIMEOUT_S) -> None:
         """Bring the drive to OPERATION ENABLED, release the brake and hold the current length."""
         with self._cond:
             if self.fault is not None:
@@ -179,7 +190,7 @@ class WinchExecutor:
                 raise DriveError(self._error or f"winch {self.winch.name}: enable failed: "
                                  f"{self.fault.reason if self.fault else self.mode.value}")
 
-    def disable(self, timeout_s: float = 3.0) -> None:
+    def disable(self, timeout_s: float = DISABLE_TIMEOUT_S) -> None:
         """Stop, engage the brake, then remove torque."""
         with self._cond:
             if self.mode in (Mode.RUNNING, Mode.ENABLING, Mode.RELEASING, Mode.HOMING):
@@ -187,7 +198,7 @@ class WinchExecutor:
         self._wait(lambda: self.mode is Mode.OFF and self._drive_state_name() in _TORQUELESS_STATES, timeout_s,
                    "disable")
 
-    def quick_stop(self, timeout_s: float = 5.0) -> None:
+    def quick_stop(self, timeout_s: float = QUICK_STOP_TIMEOUT_S) -> None:
         """Operator quick stop: the drive's quick-stop ramp, then brake, then torque off (no fault latched)."""
         with self._cond:
             if self.mode in (Mode.RUNNING, Mode.HOMING):
@@ -195,7 +206,7 @@ class WinchExecutor:
                 self._set_mode(Mode.QUICK_STOPPING)
         self._wait(lambda: self.mode is Mode.OFF, timeout_s, "quick stop")
 
-    def fault_reset(self, timeout_s: float = 2.0) -> None:
+    def fault_reset(self, timeout_s: float = FAULT_RESET_TIMEOUT_S) -> None:
         """Operator command: clear the latched fault and, if the drive is in FAULT, reset it (edge)."""
         with self._cond:
             if self.mode not in (Mode.OFF, Mode.RUNNING):
@@ -294,7 +305,7 @@ class WinchExecutor:
             self._set_mode(Mode.HOMING)
             self._homing_phase = HomingPhase.CONFIGURING
             self._job = self._sdo.submit(self._configure_homing)
-        self._wait(lambda: self.mode is not Mode.HOMING, timeout_s + 1.0, "homing")
+        self._wait(lambda: self.mode is not Mode.HOMING, timeout_s + HOMING_WAIT_MARGIN_S, "homing")
         with self._cond:
             if not self.homed:
                 raise DriveError(self._error or f"winch {self.winch.name}: homing failed: {self.unhomed_reason}")
@@ -425,7 +436,7 @@ class WinchExecutor:
         if mode is Mode.OFF:
             return od.CW_DISABLE_VOLTAGE, hold
         if mode is Mode.RESETTING:
-            if state is State.FAULT and elapsed < 1.0:
+            if state is State.FAULT and elapsed < FAULT_RESET_WINDOW_S:
                 return (od.CW_FAULT_RESET if elapsed > period_s * 1.5 else od.CW_DISABLE_VOLTAGE), hold
             if state is State.FAULT:
                 self._error = f"winch {self.winch.name}: drive stays in FAULT after fault reset"
@@ -450,7 +461,8 @@ class WinchExecutor:
             return self._step_homing(fb, t_s, elapsed), hold
         if mode is Mode.QUICK_STOPPING:
             stopped = state is State.QUICK_STOP_ACTIVE and fb.velocity_counts_s == 0
-            if stopped or elapsed > 5.0 or state not in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE):
+            ramping = state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
+            if stopped or elapsed > QUICK_STOP_LIMIT_S or not ramping:
                 self._set_mode(Mode.BRAKING)
             return od.CW_QUICK_STOP, hold
         return self._step_braking(state, t_s)
@@ -461,7 +473,7 @@ class WinchExecutor:
             self._set_mode(Mode.RELEASING)
             self._job = self._sdo.submit(self.link.set_brake, False)
             return od.CW_ENABLE_OPERATION, hold
-        if state is State.FAULT or elapsed > 1.0:
+        if state is State.FAULT or elapsed > ENABLE_LIMIT_S:
             shown = state.value if state else "unknown"
             self._error = (f"winch {self.winch.name}: drive is in FAULT; reset it first" if state is State.FAULT
                            else f"winch {self.winch.name}: enable timed out in drive state {shown}")
