@@ -188,6 +188,7 @@ def _pole_errors_m(robot_path: Path, truth: np.ndarray) -> np.ndarray:
     return np.linalg.norm(load_robot(robot_path).pulleys_m.mean(axis=1) - truth, axis=1)
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(170)
 def test_guided_calibration_on_the_hil_installs_a_model_closer_to_the_truth(tmp_path: Path, capsys) -> None:
     true_robot = load_robot(ROBOT_FILE)

@@ -19,6 +19,8 @@ from coordinator.model.robot import load_robot
 from coordinator.model.site import load_site
 from hil.gps import GpsConfig, GpsEmulator
 
+pytestmark = pytest.mark.hil
+
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 ROBOT = EXAMPLES / "paper-triangle-poles.toml"
 SITE = EXAMPLES / "site-paper.toml"

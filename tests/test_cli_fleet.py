@@ -52,6 +52,7 @@ def rdcr(capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch, *args: 
     return code, out, err
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(90)
 def test_status_and_refused_commands(service: ServiceProcess, capsys, monkeypatch):
     code, out, err = rdcr(capsys, monkeypatch, "status", "--once", "--json", "--connect", service.endpoint,
@@ -89,6 +90,7 @@ def test_status_and_refused_commands(service: ServiceProcess, capsys, monkeypatc
     assert code == 0 and json.loads(out)["message"] == "no move running"
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(60)
 def test_bad_arguments_and_no_coordinator(capsys, monkeypatch):
     code, _, err = rdcr(capsys, monkeypatch, "move", "1", "0", "nan", "--site-name", SITE_NAME)

@@ -19,6 +19,8 @@ from coordinator.model.robot import load_robot
 from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet, all_present, status, wait_ready, wait_status
 
+pytestmark = pytest.mark.hil
+
 RDCR = str(Path(sys.executable).parent / "rdcr")
 
 

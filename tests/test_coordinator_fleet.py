@@ -27,6 +27,8 @@ from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file
 from firmware_host.wire.timescale import ramp_extent_s
 
+pytestmark = pytest.mark.hil
+
 START_M = (0.0, 0.0, 3.0)
 OFFSETS_S = {"t1": 1000.0, "t2": -50.0, "t3": 0.0}
 SAME_INSTANT_S = 1e-3  # the coordinator's clock estimate is good to 1 ms

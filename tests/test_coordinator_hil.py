@@ -20,6 +20,8 @@ from firmware_host import wire as p
 from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet
 
+pytestmark = pytest.mark.hil
+
 EXAMPLES = ROBOT_FILE.parent
 START_M = (0.0, 0.0, 3.0)
 

@@ -31,6 +31,8 @@ from firmware_host import wire as p
 from firmware_host.wire.key_file import Keyring
 from hil.fleet import all_homed, wait_status
 
+pytestmark = pytest.mark.hil
+
 # t1 is the reference; t2 and t3 run +-50 ms off with opposite drifts.
 CLOCK_OFFSETS_S = {"t1": 0.0, "t2": 0.050, "t3": -0.050}
 CLOCK_DRIFTS_PPM = {"t1": 0.0, "t2": 80.0, "t3": -60.0}

@@ -52,6 +52,7 @@ def publishing_truck(tmp_path):
     network.close()
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(60)
 def test_the_agent_publishes_its_averaged_pole_top_fix(publishing_truck):
     _, network, site, top = publishing_truck
@@ -75,6 +76,7 @@ def test_the_agent_publishes_its_averaged_pole_top_fix(publishing_truck):
     assert 0 < fix.horizontal_sigma_m < 0.01
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(90)
 def test_calibrate_gps_fleet_takes_the_published_fixes(publishing_truck, tmp_path, capsys):
     endpoint, _, _, top = publishing_truck
@@ -90,6 +92,7 @@ def test_calibrate_gps_fleet_takes_the_published_fixes(publishing_truck, tmp_pat
         assert np.array_equal(after.pairs[index].pulleys_m, before.pairs[index].pulleys_m)
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(60)
 def test_calibrate_gps_fleet_without_any_fix_is_refused(tmp_path, capsys):
     endpoint = free_tcp_endpoint()

@@ -26,6 +26,8 @@ import json, os, sys, threading, time
 from pathlib import Path
 from hil.fleet import HilFleet
 
+pytestmark = pytest.mark.hil
+
 robot, trucks, site, workdir, start = json.loads(sys.argv[1])
 fleet = HilFleet(Path(robot), [Path(t) for t in trucks], Path(site), Path(workdir), tuple(start))
 failures, thread_ids = [], []

@@ -177,6 +177,7 @@ def _read_until(process: subprocess.Popen, text: str, timeout_s: float = 20.0) -
     return seen
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(90)
 def test_hold_to_jog_on_a_pseudo_terminal_moves_only_while_keys_repeat(rig: Rig) -> None:
     before = termios.tcgetattr(rig.follower)
@@ -227,6 +228,7 @@ def test_hold_to_jog_on_a_pseudo_terminal_moves_only_while_keys_repeat(rig: Rig)
         process.wait(timeout=10)
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(90)
 def test_cartesian_hold_jog_drives_every_pair_at_its_cable_rate_and_stops_on_release(rig: Rig) -> None:
     robot = load_robot(ROBOT_FILE)
@@ -258,6 +260,7 @@ def test_cartesian_hold_jog_drives_every_pair_at_its_cable_rate_and_stops_on_rel
     assert jogs[-2]["request"]["velocity_mps"] == [0.0, 0.0, 0.0]  # the release
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(60)
 def test_cartesian_jog_is_refused_where_it_would_leave_the_workspace(tmp_path: Path) -> None:
     # 0.55 m inside the workspace's edge towards -y (t3's cables would go slack past it).

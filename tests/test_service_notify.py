@@ -44,6 +44,7 @@ def _messages_until(sock: socket.socket, wanted: str, timeout_s: float) -> list[
     raise AssertionError(f"no {wanted!r} within {timeout_s} s; got {received}")
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(60)
 def test_agent_service_notifies_ready_watchdog_and_stopping(notify_socket, tmp_path):
     path, sock = notify_socket

@@ -31,6 +31,8 @@ from firmware_host.wire.key_file import load_keyring
 from hil.fleet import HilFleet, all_present, home_all, start_move, status, wait_move_end, wait_status
 from hil.physics.tether import DEFAULT_DAUGHTER_MASS_KG
 
+pytestmark = pytest.mark.hil
+
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
 ROBOT_FILE = EXAMPLES / "paper-triangle.toml"

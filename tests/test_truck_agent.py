@@ -205,6 +205,7 @@ def test_black_box_records_the_session_rotated(tmp_path: Path) -> None:
     assert {0x000, 0x080, 0x181, 0x201, 0x601, 0x581, 0x701, 0x77F} <= ids
 
 
+@pytest.mark.hil
 @pytest.mark.timeout(60)
 def test_sigterm_after_the_bus_is_gone_exits_at_once_with_one_clear_error(tmp_path: Path) -> None:
     """The slcan adapter's other end (the HIL world) dies first: the agent trips and withholds systemd's

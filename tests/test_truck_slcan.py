@@ -19,6 +19,8 @@ from firmware_host.can.bus import BulkSlcanBus, open_bus
 from firmware_host.config import BusConfig, load_truck_config
 from hil.links.slcan_pty import SlcanPtyBus
 
+pytestmark = pytest.mark.hil
+
 
 @pytest.fixture
 def world(tmp_path: Path):
