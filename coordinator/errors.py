@@ -2,6 +2,8 @@
 
 ``InputError`` (exit 2): the command line or an input file is invalid.
 ``Refusal`` (exit 3): the request is valid but cannot be done (out of reach, refused move, ...).
+``ClockNotSynchronised`` (exit 3) and ``UnknownTruck`` (exit 2): what the fleet link raises when a command
+cannot be sent to a truck.
 """
 
 from __future__ import annotations
@@ -26,3 +28,18 @@ class Refusal(RdcrError):
 
     exit_code = 3
     code = "refused"
+
+
+class ClockNotSynchronised(RdcrError):
+    """A truck's clock is not (or no longer) estimated, so no time can be put in a command to it; the message
+    names the truck."""
+
+    exit_code = 3
+    code = "refused"
+
+
+class UnknownTruck(RdcrError):
+    """A truck name the fleet link does not track; the message names it and the trucks it knows."""
+
+    exit_code = 2
+    code = "invalid_input"

@@ -45,7 +45,7 @@ from typing import Protocol
 import msgspec
 import numpy as np
 
-from coordinator.errors import InputError, Refusal
+from coordinator.errors import ClockNotSynchronised, InputError, Refusal, UnknownTruck
 from coordinator.motion.planner import CablePlan, plan_chunks
 from firmware_host.wire import QUICK_STOP_LEAD_S, STOP_LEAD_S, Authority, Jog, SetModel, Stop, TrajectoryChunk
 from firmware_host.wire.timescale import latest_authority_s, ramp_extent_s
@@ -219,7 +219,7 @@ class MoveRunner:
                     chunks[key] = plan_chunks(plan, key, move_id, start_s,
                                               to_truck_s=lambda t, truck=truck: self.fleet.to_truck_s(truck, t),
                                               samples_per_chunk=self.config.samples_per_chunk)
-            except RuntimeError as error:  # a clock lost since the preconditions: nothing was sent
+            except (ClockNotSynchronised, UnknownTruck) as error:  # a clock lost since the preconditions, nothing sent
                 raise Refusal(f"move {move_id} not started: {error}") from None
             move = Move(move_id, plan, np.asarray(target_m, dtype=float), start_s, trucks, chunks)
             self._move = move
@@ -227,7 +227,7 @@ class MoveRunner:
                 for truck in trucks:
                     self.fleet.send(truck, SetModel(plan.robot_hash))
                 self._stream(move, start_s + self.config.authority_horizon_s, ahead_s=0.0)  # the rest once running
-            except (RuntimeError, KeyError) as error:
+            except (ClockNotSynchronised, UnknownTruck) as error:
                 self._abort(move, f"could not send its first chunks: {error}")
             now = self.clock()
             if now > start_s - self.config.start_margin_s:
@@ -243,7 +243,7 @@ class MoveRunner:
         for truck in move.trucks:
             try:
                 self.fleet.send(truck, Stop(move.move_id, reason))
-            except (RuntimeError, KeyError) as error:
+            except (ClockNotSynchronised, UnknownTruck) as error:
                 log.warning("move %s: Stop to %s not sent: %s", move.move_id, truck, error)
         self._end(move, MoveState.FAILED, f"not started: {reason}", self.clock())
         raise Refusal(f"move {move.move_id} not started: {reason}")
@@ -280,7 +280,7 @@ class MoveRunner:
         for truck in move.trucks:
             try:
                 self.fleet.send(truck, Authority(move.move_id, self.fleet.to_truck_s(truck, until_s), move.ramp_s))
-            except (RuntimeError, KeyError) as error:
+            except (ClockNotSynchronised, UnknownTruck) as error:
                 unreachable.append(f"{truck} ({error})")
         return unreachable
 
@@ -309,7 +309,7 @@ class MoveRunner:
                     try:
                         self._stream(move, now + self.config.authority_horizon_s)
                         self._grant(move, now)
-                    except (RuntimeError, KeyError) as error:  # a truck's clock lost between the checks
+                    except (ClockNotSynchronised, UnknownTruck) as error:  # a truck's clock lost between the checks
                         self.pull_in(f"could not stream to every truck: {error}")
             finish_s = move.authority_s + move.ramp_s + self.config.finish_margin_s if move.authority_s else now
             if move.state is MoveState.STOPPING and now >= finish_s:
@@ -401,7 +401,8 @@ class JogLeases:
         self._jogs: dict[tuple[str, str], _Jog] = {}
 
     def start(self, truck: str, winch: str, rate_mps: float, duration_s: float) -> None:
-        """Send the first Jog now and keep it alive for ``duration_s`` (RuntimeError if the clock is unknown)."""
+        """Send the first Jog now and keep it alive for ``duration_s`` (ClockNotSynchronised if the clock is
+        unknown)."""
         with self._lock:
             now = self.clock()
             jog = _Jog(rate_mps, now + duration_s, now)
@@ -419,7 +420,7 @@ class JogLeases:
                     try:
                         self.fleet.send(truck, Jog(winch, jog.rate_mps, self.fleet.to_truck_s(truck, jog.end_s)))
                         jog.sent_s = now
-                    except (RuntimeError, KeyError) as error:
+                    except (ClockNotSynchronised, UnknownTruck) as error:
                         log.warning("jog %s/%s dropped: %s", truck, winch, error)
                         del self._jogs[(truck, winch)]
 
@@ -430,7 +431,7 @@ class JogLeases:
             for (truck, winch) in list(self._jogs):
                 try:
                     self.fleet.send(truck, Jog(winch, 0.0, self.fleet.to_truck_s(truck, self.clock())))
-                except (RuntimeError, KeyError) as error:
+                except (ClockNotSynchronised, UnknownTruck) as error:
                     log.warning("jog stop %s/%s not sent: %s", truck, winch, error)
                 stopped.append(f"{truck}/{winch}")
             self._jogs.clear()

@@ -35,7 +35,7 @@ import msgspec
 import numpy as np
 import zenoh
 
-from coordinator.errors import InputError, RdcrError, Refusal
+from coordinator.errors import ClockNotSynchronised, InputError, RdcrError, Refusal, UnknownTruck
 from coordinator.model.kinematics import cable_rates
 from coordinator.model.robot import Robot, parse_robot
 from coordinator.model.site import Site
@@ -382,7 +382,7 @@ class Coordinator:
         for truck in trucks:
             try:
                 self.fleet.send(truck, body)
-            except (RuntimeError, KeyError, zenoh.ZError) as error:
+            except (ClockNotSynchronised, UnknownTruck, zenoh.ZError) as error:
                 failed.append(f"{truck} ({error})")
         return failed
 
@@ -525,7 +525,7 @@ class Coordinator:
         for view in self.fleet.views():
             try:
                 truck_now = self.fleet.to_truck_s(view.name, now)
-            except RuntimeError:
+            except ClockNotSynchronised:
                 truck_now = None
             winches = []
             for winch in view.telemetry.winches if view.telemetry else []:

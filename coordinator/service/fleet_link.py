@@ -27,6 +27,7 @@ from typing import Any
 import msgspec
 import zenoh
 
+from coordinator.errors import ClockNotSynchronised, UnknownTruck
 from coordinator.service.clocks import ClockEstimate, ClockPoller
 from firmware_host import wire as p
 from firmware_host.wire.key_file import Keyring
@@ -171,10 +172,10 @@ class FleetLink:
         return list(self._trucks)
 
     def view(self, name: str) -> TruckView:
-        """A snapshot of one tracked truck (KeyError for an unknown name)."""
+        """A snapshot of one tracked truck (UnknownTruck for an unknown name)."""
         now = self.clock()
         with self._lock:
-            state = self._trucks[name]
+            state = self._state(name)
             last_news = max((t for t in (state.presence_rx_s, state.telemetry_rx_s) if t is not None), default=None)
             period = state.presence.heartbeat_period_s if state.presence else p.DEFAULT_HEARTBEAT_PERIOD_S
             limit_s = self.config.stale_periods * period
@@ -219,7 +220,7 @@ class FleetLink:
         """The authority T_a that ``truck`` last reported holding for ``move_id`` (the earliest of its winches',
         coordinator clock), None if its latest telemetry shows none for that move or its clock is unknown."""
         with self._lock:
-            telemetry = self._trucks[truck].telemetry
+            telemetry = self._state(truck).telemetry
         estimate = self.clock_estimate(truck)
         if telemetry is None or estimate is None or telemetry.move_id != move_id:
             return None
@@ -227,11 +228,20 @@ class FleetLink:
         return estimate.to_coordinator_s(min(held)) if held else None
 
     def to_truck_s(self, truck: str, t_s: float) -> float:
-        """Coordinator-clock time ``t_s`` in ``truck``'s clock; RuntimeError if its clock is not synchronised."""
+        """Coordinator-clock time ``t_s`` in ``truck``'s clock; ClockNotSynchronised if its clock is not
+        synchronised, UnknownTruck for an untracked truck."""
+        self._state(truck)
         estimate = self.clock_estimate(truck)
         if estimate is None:
-            raise RuntimeError(f"truck {truck}: clock not synchronised")
+            raise ClockNotSynchronised(f"truck {truck}: clock not synchronised")
         return estimate.to_truck_s(t_s)
+
+    def _state(self, truck: str) -> TruckState:
+        """The state of a tracked truck; UnknownTruck naming the tracked ones otherwise."""
+        state = self._trucks.get(truck)
+        if state is None:
+            raise UnknownTruck(f"unknown truck {truck!r} (the fleet link tracks {', '.join(self._trucks) or 'none'})")
+        return state
 
     def clear_faults(self, truck: str = "", winch: str = "") -> None:
         """Forget recorded faults (after a Reset): of one winch, one truck, or all (empty names)."""
@@ -246,12 +256,12 @@ class FleetLink:
     def send(self, truck: str, body: msgspec.Struct) -> None:
         """Sign and send one command to ``truck`` (header time in the truck's clock).
 
-        RuntimeError if the truck's clock is not synchronised; KeyError for an untracked truck.
+        ClockNotSynchronised if the truck's clock is not synchronised; UnknownTruck for an untracked truck.
         """
         key = p.truck_key(self.site, truck, "command")
         with self._send_lock:
             payload = self.outbox.pack(key, body, time_s=self.to_truck_s(truck, self.clock()))
-            self._publishers[truck].put(payload)
+            self._publishers[truck].put(payload)  # declared for every tracked truck from start() to close()
 
     # --- subscriptions -------------------------------------------------------------------------
     def _guarded(self, callback: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
@@ -315,7 +325,7 @@ class FleetLink:
         """Send SetModel(our robot hash) to ``truck``; False (logged) if its clock is not synchronised yet."""
         try:
             self.send(truck, p.SetModel(self.robot_hash))
-        except RuntimeError as error:
+        except ClockNotSynchronised as error:
             log.info("SetModel to %s deferred: %s", truck, error)
             return False
         with self._lock:

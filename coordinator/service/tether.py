@@ -29,7 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from coordinator.errors import InputError, Refusal
+from coordinator.errors import ClockNotSynchronised, InputError, Refusal, UnknownTruck
 from coordinator.model.robot import GRAVITY_MPS2, Robot
 from coordinator.service.estimator import Estimator
 from coordinator.service.fleet_link import FleetLink, TruckView
@@ -268,7 +268,7 @@ class TetherControl:
         assert self.agent is not None
         try:
             self.fleet.send(self.agent, body)
-        except (RuntimeError, KeyError) as error:
+        except (ClockNotSynchronised, UnknownTruck) as error:
             raise Refusal(f"{what} refused: {error}") from None
 
     # --- status --------------------------------------------------------------------------------
