@@ -64,6 +64,7 @@ class MoveState(enum.StrEnum):
 
 
 ACTIVE_STATES = (MoveState.RUNNING, MoveState.STOPPING)  # a move in these states holds the fleet
+JOG_REFRESH_S = 0.1  # a jog is re-sent this often while it lasts (inside a truck's jog lease, 0.3 s by default)
 
 
 class TruckLink(Protocol):
@@ -393,7 +394,8 @@ class JogLeases:
     ``until_s`` = its end (truck clock) until then. If the coordinator dies, the trucks' leases stop the jog.
     """
 
-    def __init__(self, fleet: TruckLink, refresh_s: float = 0.1, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, fleet: TruckLink, refresh_s: float = JOG_REFRESH_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.fleet = fleet
         self.refresh_s = refresh_s
         self.clock = clock

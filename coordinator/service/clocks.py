@@ -49,6 +49,9 @@ DEFAULT_MAX_UNCERTAINTY_S = 1e-3
 DEFAULT_DRIFT_BOUND_PPM = 200.0  # largest relative drift of two clocks believed (quartz: tens of ppm)
 DEFAULT_DRIFT_WANDER_PPM = 1.0  # how far the drift may wander from constant over the window (temperature)
 MIN_DRIFT_SPAN_S = 2.0  # the lowest-delay exchanges must span this long before drift is fitted
+CLOCK_QUERY_TIMEOUT_S = 0.5  # a clock exchange with no reply within this is dropped
+CLOCK_POLL_PERIOD_S = 0.1  # the poller exchanges with every truck this often
+THREAD_JOIN_MARGIN_S = 1.0  # close() waits a query's timeout plus this for the polling thread to end
 
 
 @dataclass(frozen=True)
@@ -219,7 +222,7 @@ def _pairs(count: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def request_clock_sample(
-    session, key_expr: str, outbox: Outbox, clock: Callable[[], float], timeout_s: float = 0.5
+    session, key_expr: str, outbox: Outbox, clock: Callable[[], float], timeout_s: float = CLOCK_QUERY_TIMEOUT_S
 ) -> ClockSample | None:
     """One exchange with a truck's clock queryable over a Zenoh ``session``; None on timeout or a bad reply."""
     t1 = clock()
@@ -256,8 +259,8 @@ class ClockPoller:
         outbox: Outbox,
         *,
         clock: Callable[[], float] = time.monotonic,
-        period_s: float = 0.1,
-        timeout_s: float = 0.5,
+        period_s: float = CLOCK_POLL_PERIOD_S,
+        timeout_s: float = CLOCK_QUERY_TIMEOUT_S,
         estimator_factory: Callable[[], ClockEstimator] = ClockEstimator,
     ) -> None:
         self.session = session
@@ -327,7 +330,7 @@ class ClockPoller:
         """Stop polling and wait for the thread."""
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout=self.timeout_s + 1.0)
+            self._thread.join(timeout=self.timeout_s + THREAD_JOIN_MARGIN_S)
             self._thread = None
 
     def __enter__(self) -> ClockPoller:

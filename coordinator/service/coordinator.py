@@ -59,6 +59,10 @@ REPLY_SENDER = "coordinator"
 # A Cartesian jog must stay inside the workspace this long past its lease (the winches' stopping time).
 CARTESIAN_JOG_LOOKAHEAD_S = 0.5
 _MAX_QUEUED_REQUESTS = 64
+CLOSE_POLL_S = 0.005  # close() checks this often whether the pulled-in authority has taken effect
+THREAD_JOIN_LIMIT_S = 2.0  # close() waits this long for each of the request and supervisor threads
+REQUEST_POLL_S = 0.1  # the request worker notices close() within this
+HEALTHY_MAX_STALL_S = 1.0  # healthy(): the supervisor's last cycle at most this old
 
 
 class Coordinator:
@@ -168,19 +172,19 @@ class Coordinator:
         if move is not None and move.authority_s is not None:
             deadline = move.authority_s
             while self.clock() < deadline:
-                time.sleep(0.005)
+                time.sleep(CLOSE_POLL_S)
         self._stopping.set()
         undeclare_all(self._declared)
         for thread in self._threads:
             if thread.is_alive():
-                thread.join(timeout=2.0)
+                thread.join(timeout=THREAD_JOIN_LIMIT_S)
         self.estimator.close()
         if self._estimate_publisher is not None:
             self._estimate_publisher.undeclare()
         self.fleet.close()
         self.audit.close()
 
-    def healthy(self, max_stall_s: float = 1.0) -> bool:
+    def healthy(self, max_stall_s: float = HEALTHY_MAX_STALL_S) -> bool:
         """True while the request and supervisor threads run and the supervisor cycled within ``max_stall_s``."""
         return all(t.is_alive() for t in self._threads) and self.clock() - self._supervised_s < max_stall_s
 
@@ -262,7 +266,7 @@ class Coordinator:
     def _serve(self) -> None:
         while not self._stopping.is_set():
             try:
-                query = self._requests.get(timeout=0.1)
+                query = self._requests.get(timeout=REQUEST_POLL_S)
             except queue.Empty:
                 continue
             try:

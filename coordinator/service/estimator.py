@@ -28,6 +28,7 @@ from firmware_host.wire import Estimate
 log = logging.getLogger(__name__)
 
 DEFAULT_PUBLISH_PERIOD_S = 0.04
+THREAD_JOIN_LIMIT_S = 2.0  # close() waits this long for the fusion thread to end
 
 
 @dataclass(frozen=True)
@@ -155,7 +156,7 @@ class Estimator:
         """Stop the fusion thread."""
         self._stop.set()
         if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout=THREAD_JOIN_LIMIT_S)
 
     def latest(self) -> FusedState | None:
         """The last good fused state, or None."""

@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 # Python hands the GIL over every 5 ms by default: an e-stop (answered on a Zenoh callback thread) would
 # wait that long per hand-off behind the supervisor, the estimator and the telemetry callbacks.
 GIL_SWITCH_S = 0.0005
+SIGNAL_POLL_S = 0.5  # the main thread waits for SIGTERM/SIGINT in slices this long (a signal ends one at once)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -106,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     notifier.ready(f"serving {where}")
     notifier.start_watchdog(coordinator.healthy)
     print(f"rdcr-coordinator: ready on {where}", flush=True)
-    while not stop.wait(0.5):
+    while not stop.wait(SIGNAL_POLL_S):
         pass
     log.info("signal received: stopping")
     notifier.stopping("stopping motion on its path")
