@@ -21,6 +21,7 @@ import numpy as np
 
 from coordinator.client import CoordinatorClient
 from coordinator.model.robot import Robot, load_robot
+from coordinator.motion.path_runner import MoveState
 from coordinator.zenoh_session import open_session
 from firmware_host import wire as p
 from firmware_host.wire.key_file import Keyring, load_keyring
@@ -104,7 +105,8 @@ class FleetRun:
         def under_way(data: dict[str, Any]) -> bool:
             current = data["move"]
             assert current is not None and current["move_id"] == move.move_id
-            assert current["state"] in ("running", "done"), f"move {current['state']}: {current['reason']}"
+            assert current["state"] in (MoveState.RUNNING, MoveState.DONE), (
+                f"move {current['state']}: {current['reason']}")
             return current["progress"] >= fraction
 
         wait_status(self.client, under_way, timeout_s, f"{fraction:.0%} of move {move.move_id}", period_s=0.02)
@@ -172,7 +174,7 @@ class FleetRun:
             self.wait_ready()
             move = self.move(target_m)
             end = self.wait_end(move)
-            if end["state"] == "done":
+            if end["state"] == MoveState.DONE:
                 return move
             if not any(kind in end["reason"] for kind in STALL_FAULTS):
                 raise AssertionError(f"move {move.move_id} ended {end['state']}: {end['reason']}")
