@@ -33,10 +33,9 @@ from coordinator.deployment.coverage import (
     parking_clearance_m,
     place_robot,
     point_margin,
-    polygon_centroid_m,
-    polygon_perimeter_m,
 )
 from coordinator.deployment.search import plan_deployment
+from coordinator.model.polygons import polygon_centroid_m, polygon_perimeter_m
 from coordinator.model.robot import Robot, load_robot
 from coordinator.model.site import load_site
 from coordinator.model.statics import Wrench, cable_tensions

@@ -14,7 +14,7 @@ from helpers.coordinator import SITE_FILE, SITE_NAME, ServiceProcess
 
 from coordinator.cli.fleet import lawnmower
 from coordinator.cli.main import run
-from coordinator.model.site import polygon_contains
+from coordinator.model.polygons import polygon_contains
 from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host.wire.key_file import generate_key_file
 

@@ -19,14 +19,14 @@ from coordinator.deployment.coverage import (
     NoParkZone,
     facing_angles_rad,
     placement_tensions_n,
-    signed_distance_m,
 )
 from coordinator.deployment.report import sensitivity
 from coordinator.deployment.search import plan_deployment, rule_of_thumb_trucks_m
 from coordinator.errors import InputError, Refusal
 from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.polygons import polygon_contains, signed_distance_m
 from coordinator.model.robot import Robot
-from coordinator.model.site import load_site, polygon_contains
+from coordinator.model.site import load_site
 from coordinator.model.statics import Wrench, cable_tensions, equilibrium_feasible
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -13,8 +13,9 @@ from coordinator.deployment.inputs import load_no_park_zones
 from coordinator.deployment.report import plan_text
 from coordinator.errors import InputError
 from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.polygons import polygon_contains
 from coordinator.model.robot import load_robot
-from coordinator.model.site import load_site, polygon_contains
+from coordinator.model.site import load_site
 from coordinator.model.statics import cable_tensions
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

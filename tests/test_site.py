@@ -10,7 +10,8 @@ import pytest
 import tomli_w
 
 from coordinator.errors import InputError
-from coordinator.model.site import load_site, parse_site, polygon_contains, save_site
+from coordinator.model.polygons import polygon_contains
+from coordinator.model.site import load_site, parse_site, save_site
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from coordinator.calibration.ground import PoleTopPrior, pole_top_prior
+from coordinator.model.polygons import angular_order_m, polygon_contains
 from coordinator.model.robot import Robot
-from coordinator.model.site import polygon_contains
 from coordinator.model.statics import equilibrium_feasible
 
 # A weak prior (sigma 100 m) that keeps an undetermined information matrix invertible in the greedy search.
@@ -82,8 +82,7 @@ def candidate_points(
     if region_m is None:
         tops = robot.pulleys_m.mean(axis=1)[:, :2]
         centre = tops.mean(axis=0)
-        order = np.argsort(np.arctan2(tops[:, 1] - centre[1], tops[:, 0] - centre[0]))
-        region_m = centre + _DEFAULT_REGION_SCALE * (tops[order] - centre)
+        region_m = centre + _DEFAULT_REGION_SCALE * (angular_order_m(tops) - centre)
     low, high = region_m.min(axis=0), region_m.max(axis=0)
     xs = np.arange(low[0], high[0] + 1e-9, spacing_m)
     ys = np.arange(low[1], high[1] + 1e-9, spacing_m)

@@ -258,7 +258,7 @@ def lawnmower(polygon_m: np.ndarray, height_m: float, spacing_m: float,
     Each pass is clipped to the polygon (and to ``inside(points (N, 3)) -> bool (N,)`` if given, sampled
     every spacing / 10); passes alternate direction. Empty when nothing of the area is reachable.
     """
-    from coordinator.model.site import polygon_contains
+    from coordinator.model.polygons import polygon_contains
 
     if not spacing_m > 0:
         raise InputError(f"--spacing must be > 0, got {spacing_m}")

@@ -27,8 +27,9 @@ import numpy as np
 
 from coordinator.errors import InputError
 from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.polygons import buffer_outline_m, polygon_perimeter_m, sample_area_m, signed_distance_m
 from coordinator.model.robot import Pair, Robot, parse_robot, robot_to_dict
-from coordinator.model.site import distance_to_polygon_m, polygon_area_m2, polygon_contains, validate_polygon
+from coordinator.model.site import validate_polygon
 from coordinator.model.statics import Wrench, cable_tensions, redundant_distribution
 from coordinator.model.workspace import Condition, equilibrium_condition, wrench_condition
 
@@ -175,73 +176,7 @@ class DeploymentPlan:
         return self.coverage.covered_with_margin
 
 
-# ----------------------------------------------------------------------------------------- geometry
-
-
-def polygon_perimeter_m(points_m: np.ndarray) -> float:
-    """Perimeter of the polygon through the points taken in angular order around their mean."""
-    points = np.asarray(points_m, dtype=float)[:, :2]
-    centre = points.mean(axis=0)
-    ordered = points[np.argsort(np.arctan2(points[:, 1] - centre[1], points[:, 0] - centre[0]))]
-    return float(np.sum(np.linalg.norm(ordered - np.roll(ordered, -1, axis=0), axis=1)))
-
-
-def polygon_centroid_m(polygon_m: np.ndarray) -> np.ndarray:
-    """Area centroid (2,) of a simple polygon (k, 2)."""
-    x, y = polygon_m[:, 0], polygon_m[:, 1]
-    x1, y1 = np.roll(x, -1), np.roll(y, -1)
-    cross = x * y1 - x1 * y
-    area = polygon_area_m2(polygon_m)
-    return np.array([np.sum((x + x1) * cross), np.sum((y + y1) * cross)]) / (6.0 * area)
-
-
-def signed_distance_m(polygon_m: np.ndarray, points_m: np.ndarray) -> np.ndarray:
-    """Distance (N,) of points (N, 2) from the polygon: positive outside, negative inside."""
-    distance = distance_to_polygon_m(polygon_m, points_m)
-    return np.where(polygon_contains(polygon_m, points_m), -distance, distance)
-
-
-def buffer_outline_m(polygon_m: np.ndarray, margin_m: float, spacing_m: float | None = None) -> np.ndarray:
-    """Points (K, 2) in order along the polygon buffered outward by ``margin_m`` (its outline if 0).
-
-    Every edge is offset along its outward normal, with arcs around convex vertices; every point
-    lies within ``margin_m`` of the polygon. ``spacing_m`` defaults to 1/200 of the perimeter.
-    """
-    if spacing_m is None:
-        spacing_m = float(np.sum(np.linalg.norm(polygon_m - np.roll(polygon_m, -1, axis=0), axis=1))) / 200
-    points = []
-    count = len(polygon_m)
-    for k in range(count):
-        a, b = polygon_m[k], polygon_m[(k + 1) % count]
-        edge = b - a
-        length = float(np.linalg.norm(edge))
-        normal = np.array([edge[1], -edge[0]]) / length  # outward for a counter-clockwise polygon
-        steps = max(2, math.ceil(length / spacing_m) + 1)
-        for t in np.linspace(0.0, 1.0, steps):
-            points.append(a + t * edge + margin_m * normal)
-        if margin_m > 0:  # the arc around the next vertex, when it is convex
-            following = polygon_m[(k + 2) % count] - b
-            next_normal = np.array([following[1], -following[0]]) / np.linalg.norm(following)
-            start, stop = math.atan2(normal[1], normal[0]), math.atan2(next_normal[1], next_normal[0])
-            turn = (stop - start) % (2 * math.pi)
-            if 0 < turn < math.pi:
-                for angle in start + turn * np.linspace(0.0, 1.0, 5)[1:-1]:
-                    points.append(b + margin_m * np.array([math.cos(angle), math.sin(angle)]))
-    return np.array(points)
-
-
-def sample_area_m(polygon_m: np.ndarray, count: int) -> tuple[np.ndarray, float]:
-    """About ``count`` grid points (N, 2) inside the polygon and the area (m^2) each one stands for."""
-    area = polygon_area_m2(polygon_m)
-    spacing = math.sqrt(area / count)
-    lower, upper = polygon_m.min(axis=0), polygon_m.max(axis=0)
-    xs = np.arange(lower[0] + spacing / 2, upper[0], spacing)
-    ys = np.arange(lower[1] + spacing / 2, upper[1], spacing)
-    grid = np.column_stack([g.ravel() for g in np.meshgrid(xs, ys)]) if len(xs) and len(ys) else np.empty((0, 2))
-    inside = grid[polygon_contains(polygon_m, grid)] if len(grid) else grid
-    if len(inside) == 0:  # a sliver thinner than the grid: stand in with its vertices
-        inside = polygon_m.copy()
-    return inside, area / len(inside)
+# ----------------------------------------------------------------------------------------- samples
 
 
 @dataclass(frozen=True)

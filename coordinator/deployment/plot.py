@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from coordinator.deployment.coverage import DeploymentPlan, buffer_outline_m
+from coordinator.deployment.coverage import DeploymentPlan
 from coordinator.errors import InputError
+from coordinator.model.polygons import buffer_outline_m
 from coordinator.model.workspace import MIN_STEP_M, plot_slice, rule_of_thumb, workspace_slices
 
 SLICE_SAMPLES_PER_SIDE = 250
@@ -47,7 +48,7 @@ def plot_deployment(plan: DeploymentPlan, path: str | Path, *, title: str = "") 
     area = _closed(request.area_m)
     axes.plot(area[:, 0], area[:, 1], color="black", linewidth=1.8, label="search area")
     if request.margin_m > 0:
-        ring = buffer_outline_m(request.area_m, request.margin_m)
+        ring = _closed(buffer_outline_m(request.area_m, request.margin_m))
         axes.plot(ring[:, 0], ring[:, 1], color="black", linewidth=0.8, linestyle="--",
                   label=f"{request.margin_m:g} m margin")
     uncovered = plan.coverage.uncovered_m

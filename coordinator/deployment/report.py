@@ -23,10 +23,8 @@ from coordinator.deployment.coverage import (
     evaluate_coverage,
     parking_clearance_m,
     place_robot,
-    polygon_centroid_m,
-    polygon_perimeter_m,
 )
-from coordinator.model.site import polygon_area_m2
+from coordinator.model.polygons import angular_order_m, polygon_area_m2, polygon_centroid_m, polygon_perimeter_m
 
 DEFAULT_OFFSETS_M = (1.0, 2.0)
 DEFAULT_POLE_DROPS_M = (0.5, 1.0)
@@ -144,9 +142,7 @@ def _trucks_payload(placement: Placement, pole_height_m: float) -> list[dict[str
 
 
 def _triangle_payload(trucks_m: np.ndarray) -> dict[str, float]:
-    centre = trucks_m.mean(axis=0)
-    ordered = trucks_m[np.argsort(np.arctan2(*(trucks_m - centre).T[::-1]))]
-    return {"perimeter_m": polygon_perimeter_m(trucks_m), "area_m2": abs(polygon_area_m2(ordered))}
+    return {"perimeter_m": polygon_perimeter_m(trucks_m), "area_m2": polygon_area_m2(angular_order_m(trucks_m))}
 
 
 def plan_payload(plan: DeploymentPlan, cases: list[SensitivityCase]) -> dict[str, Any]:

@@ -34,11 +34,10 @@ from coordinator.deployment.coverage import (
     place_robot,
     planned_robot,
     point_margin,
-    polygon_centroid_m,
-    polygon_perimeter_m,
     truck_clearances_m,
 )
 from coordinator.errors import Refusal
+from coordinator.model.polygons import polygon_centroid_m, polygon_perimeter_m
 from coordinator.model.robot import Robot
 
 # How far a truck may turn off its pair's facing direction.

@@ -36,6 +36,7 @@ import tomli_w
 from coordinator.errors import InputError
 from coordinator.model import validate
 from coordinator.model.geodesy import LocalFrame
+from coordinator.model.polygons import crossing_edges, oriented_ring_m, polygon_area_m2, polygon_contains
 
 # A search area smaller than this is surely a unit or typing mistake.
 MIN_AREA_M2 = 1.0
@@ -86,34 +87,6 @@ class Site:
 # ----------------------------------------------------------------------------------------- polygons
 
 
-def polygon_area_m2(polygon_m: np.ndarray) -> float:
-    """Signed area (positive when counter-clockwise) of a polygon (k, 2), shoelace formula."""
-    x, y = polygon_m[:, 0], polygon_m[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-
-
-def polygon_contains(polygon_m: np.ndarray, points_m: np.ndarray, edge_tolerance_m: float = 1e-9) -> np.ndarray:
-    """Point-in-polygon (even-odd ray casting) for points (N, >=2); points on an edge count as inside."""
-    points = np.asarray(points_m, dtype=float).reshape(-1, np.shape(points_m)[-1])[:, :2]
-    px, py = points[:, 0][:, None], points[:, 1][:, None]
-    ax, ay = polygon_m[:, 0][None, :], polygon_m[:, 1][None, :]
-    bx, by = np.roll(polygon_m[:, 0], -1)[None, :], np.roll(polygon_m[:, 1], -1)[None, :]
-    crosses = (ay > py) != (by > py)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_at = ax + (py - ay) * (bx - ax) / (by - ay)
-    inside = np.count_nonzero(crosses & (px < x_at), axis=1) % 2 == 1
-    return inside | (distance_to_polygon_m(polygon_m, points) <= edge_tolerance_m)
-
-
-def _segments_cross(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> bool:
-    def orient(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> float:
-        return float((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
-
-    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
-    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
-    return d1 * d2 < 0 and d3 * d4 < 0
-
-
 def validate_polygon(points: Any, source: str, context: str) -> np.ndarray:
     """A search polygon from a list of [x, y]: finite, >= 3 vertices, simple, non-zero area; made CCW."""
     if not isinstance(points, list | tuple) or len(points) < 3:
@@ -131,19 +104,17 @@ def validate_polygon(points: Any, source: str, context: str) -> np.ndarray:
         if np.allclose(polygon[k], polygon[(k + 1) % len(polygon)]):
             raise InputError(f"{validate.where(source, context)}: vertices {k} and {(k + 1) % len(polygon)} coincide")
     count = len(polygon)
-    for i in range(count):
-        for j in range(i + 2, count):
-            if i == 0 and j == count - 1:
-                continue  # adjacent through the closing edge
-            if _segments_cross(polygon[i], polygon[(i + 1) % count], polygon[j], polygon[(j + 1) % count]):
-                raise InputError(
-                    f"{validate.where(source, context)}: the polygon crosses itself (edge {i}-{(i + 1) % count} "
-                    f"and edge {j}-{(j + 1) % count})"
-                )
+    crossing = crossing_edges(polygon)
+    if crossing is not None:
+        i, j = crossing
+        raise InputError(
+            f"{validate.where(source, context)}: the polygon crosses itself (edge {i}-{(i + 1) % count} "
+            f"and edge {j}-{(j + 1) % count})"
+        )
     area = polygon_area_m2(polygon)
-    if abs(area) < MIN_AREA_M2:
-        raise InputError(f"{validate.where(source, context)}: the polygon's area is {abs(area):.3g} m^2 (degenerate)")
-    return polygon if area > 0 else polygon[::-1].copy()
+    if area < MIN_AREA_M2:
+        raise InputError(f"{validate.where(source, context)}: the polygon's area is {area:.3g} m^2 (degenerate)")
+    return oriented_ring_m(polygon, counter_clockwise=True)
 
 
 def _geojson_ring(path: Path, source: str) -> list[list[float]]:
@@ -325,26 +296,12 @@ def save_site(site: Site, path: str | Path, *, overwrite: bool = False) -> Path:
     return path
 
 
-def distance_to_polygon_m(polygon_m: np.ndarray, points_m: np.ndarray) -> np.ndarray:
-    """Distance (N,) from each point to the polygon's boundary (0 on it), for margins and messages."""
-    points = np.asarray(points_m, dtype=float).reshape(-1, np.shape(points_m)[-1])[:, :2]
-    a = polygon_m[None, :, :]
-    b = np.roll(polygon_m, -1, axis=0)[None, :, :]
-    edge = b - a
-    t = np.clip(np.einsum("nkj,nkj->nk", points[:, None, :] - a, edge) / np.einsum("nkj,nkj->nk", edge, edge), 0, 1)
-    nearest = a + t[:, :, None] * edge
-    return np.min(np.linalg.norm(points[:, None, :] - nearest, axis=2), axis=1)
-
-
 __all__ = [
     "MIN_AREA_M2",
     "Site",
     "Truck",
-    "distance_to_polygon_m",
     "load_site",
     "parse_site",
-    "polygon_area_m2",
-    "polygon_contains",
     "save_site",
     "site_to_dict",
     "validate_polygon",

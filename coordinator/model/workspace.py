@@ -23,6 +23,7 @@ square example is far larger than its SEW, so using it would mislead a crew).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -32,10 +33,12 @@ from typing import TYPE_CHECKING, Any
 
 import contourpy
 import numpy as np
+import shapely
 
 from coordinator.errors import InputError
 from coordinator.model import validate
 from coordinator.model.kinematics import inverse_kinematics
+from coordinator.model.polygons import oriented_ring_m, polygon_area_m2, polygon_contains
 from coordinator.model.robot import Robot
 from coordinator.model.statics import Wrench, wrench_feasible
 
@@ -178,11 +181,6 @@ def feasible_points(
 # ----------------------------------------------------------------------------------------- polygons
 
 
-def _signed_area_m2(ring: np.ndarray) -> float:
-    x, y = ring[:, 0], ring[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-
-
 def _drop_collinear(ring: np.ndarray) -> np.ndarray:
     """The ring without vertices lying on the straight line through their neighbours."""
     before, after = np.roll(ring, 1, axis=0), np.roll(ring, -1, axis=0)
@@ -200,13 +198,18 @@ class Polygon:
     exterior_m: np.ndarray  # (k, 2), not repeating the first vertex
     holes_m: tuple[np.ndarray, ...] = ()
 
+    @functools.cached_property
+    def shape(self) -> shapely.Polygon:
+        """The same region as a shapely polygon."""
+        return shapely.Polygon(self.exterior_m, self.holes_m)
+
     @property
     def area_m2(self) -> float:
         """Area of the exterior minus the holes."""
-        return abs(_signed_area_m2(self.exterior_m)) - sum(abs(_signed_area_m2(h)) for h in self.holes_m)
+        return polygon_area_m2(self.shape)
 
     def path(self) -> MplPath:
-        """A matplotlib compound path (exterior and holes) for drawing or point tests."""
+        """A matplotlib compound path (exterior and holes) for drawing."""
         from matplotlib.path import Path as MplPath
 
         rings = [self.exterior_m, *self.holes_m]
@@ -217,14 +220,8 @@ class Polygon:
         return MplPath(vertices, codes)
 
     def contains_xy(self, points_xy: np.ndarray) -> np.ndarray:
-        """(N,) True for ground points (N, 2) inside the exterior and outside every hole."""
-        from matplotlib.path import Path as MplPath
-
-        points = np.asarray(points_xy, dtype=float).reshape(-1, 2)
-        inside = MplPath(self.exterior_m).contains_points(points)
-        for hole in self.holes_m:
-            inside &= ~MplPath(hole).contains_points(points)
-        return inside
+        """(N,) True for ground points (N, 2) inside the exterior and outside every hole (boundary: inside)."""
+        return polygon_contains(self.shape, points_xy)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able: rings as [[x, y], ...] lists and the area."""
@@ -233,10 +230,6 @@ class Polygon:
             "holes_m": [np.round(hole, 4).tolist() for hole in self.holes_m],
             "area_m2": round(self.area_m2, 3),
         }
-
-
-def _oriented(ring: np.ndarray, counter_clockwise: bool) -> np.ndarray:
-    return ring if (_signed_area_m2(ring) > 0) == counter_clockwise else ring[::-1]
 
 
 def boundary_polygons(x_m: np.ndarray, y_m: np.ndarray, feasible: np.ndarray) -> tuple[Polygon, ...]:
@@ -258,8 +251,8 @@ def boundary_polygons(x_m: np.ndarray, y_m: np.ndarray, feasible: np.ndarray) ->
         rings = [_drop_collinear(points[a : b - 1]) for a, b in itertools.pairwise(offsets)]
         rings = [ring for ring in rings if len(ring) >= 3]
         if rings:
-            holes = tuple(_oriented(ring, counter_clockwise=False) for ring in rings[1:])
-            polygons.append(Polygon(_oriented(rings[0], counter_clockwise=True), holes))
+            holes = tuple(oriented_ring_m(ring, counter_clockwise=False) for ring in rings[1:])
+            polygons.append(Polygon(oriented_ring_m(rings[0], counter_clockwise=True), holes))
     return tuple(polygons)
 
 
@@ -419,7 +412,7 @@ def rule_of_thumb(robot: Robot) -> RuleOfThumb | None:
     tops = pole_tops_m(robot)[:, :2]
     midpoints = (tops + np.roll(tops, -1, axis=0)) / 2
     return RuleOfThumb(
-        Polygon(_oriented(midpoints, counter_clockwise=True)),
+        Polygon(oriented_ring_m(midpoints, counter_clockwise=True)),
         "triangle through the midpoints of the truck triangle (pole tops = crossbar centres, on the ground)",
     )
 
