@@ -88,6 +88,7 @@ def test_rule_of_thumb_placement_of_the_paper_area_is_the_paper_triangle(paper_r
     np.testing.assert_allclose(np.cos(directions - facing_angles_rad(paper_robot)), 1.0, atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("margin_m", [0.0, 1.0])
 def test_plan_covers_the_paper_case_at_least_as_well_as_its_rule_of_thumb(paper_robot: Robot, margin_m: float) -> None:
@@ -114,6 +115,7 @@ def test_the_paper_placement_covers_its_rule_of_thumb_triangle_but_not_a_margin(
     assert not np.all(_held(paper_robot, np.column_stack([corners_out, np.full(3, 5.0)])))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_equilibrium_only_plan_is_held_with_non_negative_tensions(paper_robot: Robot) -> None:
     """The paper's own workspace (tensions >= 0, no upper limit, no length limits) as the coverage test."""
@@ -128,6 +130,7 @@ def test_equilibrium_only_plan_is_held_with_non_negative_tensions(paper_robot: R
 # ----------------------------------------------------------------------------------------- other sites
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_elongated_site_stretches_the_triangle_and_beats_the_rule_of_thumb(paper_robot: Robot) -> None:
     site = load_site(EXAMPLES / "site-elongated.toml")
@@ -143,6 +146,7 @@ def test_elongated_site_stretches_the_triangle_and_beats_the_rule_of_thumb(paper
     assert np.all(_held(plan.placement.robot, _random_points_m(site.search_area_m, 400, 5.0)))
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_no_park_zone_over_the_natural_spot_moves_the_truck(paper_robot: Robot) -> None:
     trucks = _paper_trucks_m(paper_robot)
@@ -195,6 +199,7 @@ def test_four_pair_tensions_have_the_linear_programs_smallest_margin(square_robo
     np.testing.assert_allclose(batched[~held], reference.tension_n[~held])  # outside: the same closed form
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_four_truck_plan_covers_a_square_area(square_robot: Robot) -> None:
     """Four trucks (8 cables, statically redundant): a plan in seconds that covers the area with its margin."""
@@ -211,6 +216,7 @@ def test_four_truck_plan_covers_a_square_area(square_robot: Robot) -> None:
 # ----------------------------------------------------------------------------------------- tolerances
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_sensitivity_shows_parking_errors_matter_only_without_a_margin(paper_robot: Robot) -> None:
     area = _midpoint_triangle_m(_paper_trucks_m(paper_robot))

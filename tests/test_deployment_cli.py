@@ -30,6 +30,7 @@ def _plan_json(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dic
     return code, json.loads(out)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_plan_writes_robot_file_report_and_figure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     output, png = tmp_path / "planned.toml", tmp_path / "plan.png"
@@ -55,6 +56,7 @@ def test_plan_writes_robot_file_report_and_figure(tmp_path: Path, capsys: pytest
     assert output.read_text() == before
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_site_that_cannot_be_covered_exits_3_and_says_what_is_left_out(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -107,6 +109,7 @@ def test_toml_no_park_zones_load(tmp_path: Path) -> None:
     assert [zone.name for zone in zones] == ["wall", "zone-2"]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 def test_plan_keeps_trucks_out_of_a_geojson_no_park_zone(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     zone = np.array([[-8.0, 45.0], [8.0, 45.0], [8.0, 75.0], [-8.0, 75.0]])  # where t3 parks without it
