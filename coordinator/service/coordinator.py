@@ -1,22 +1,11 @@
-"""The coordinator service ``rdcr-coordinator``: operator requests in, the fleet driven, every decision audited.
+"""The coordinator: operator requests in, the fleet driven, every decision audited.
 
-::
-
-    rdcr-coordinator --site SITE.toml --robot ROBOT.toml --keys KEYS.toml --listen tcp/127.0.0.1:7447 \\
-                     [--connect ENDPOINT ...] [--audit-log FILE] [--state-dir DIR] [--log-level info]
-
-One Zenoh session carries a queryable on ``coordinator_request_key(site)`` answering every
-``OperatorRequest`` with an ``OperatorReply`` (``ok``, or ``code`` = invalid_input / refused /
-refused_path / no_forward_solution / internal and a message naming what and where), a liveliness token
-on ``coordinator_presence_key(site)``, the ``FleetLink`` to the trucks and the ``Estimator`` publishing
-``Estimate`` at ~25 Hz. Requests are handled one at a time, in arrival order, on one worker thread.
-A supervisor thread (every ``supervise_period_s``) checks the fleet and keeps the running move's
-streaming and authority going (``coordinator.motion.path_runner``), pulling authority in on the first problem.
-
-A ``MoveRequest``/``PathRequest`` reply returns as soon as the move is started (move_id, planned
-duration, ramp); the operator polls ``StatusRequest`` for its state. The e-stop latch persists in
-``STATE_DIR/estop.json`` across restarts until a fleet-wide Reset. SIGTERM/SIGINT: authority is pulled
-in (the end-effector stops on its path), then the service exits 0. docs/coordinator.md has the details.
+``Coordinator`` holds one Zenoh session's queryable on ``coordinator_request_key(site)``: each
+``OperatorRequest`` goes to its handler by type (``_handlers``) and gets an ``OperatorReply`` (``ok``, or a
+code and a message naming what and where). Requests run one at a time on a worker thread (an e-stop at
+once, on the Zenoh thread). A supervisor thread keeps the running move's streaming and authority going
+(``coordinator.motion.path_runner``) and pulls authority in on the first problem its ``Preconditions``
+find. ``coordinator.service.main`` is the process around it.
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from coordinator.errors import Refusal
@@ -16,21 +17,19 @@ from coordinator.service.tether import TetherControl
 from firmware_host import wire as p
 
 
+@dataclass
 class Preconditions:
     """The coordinator's checks of the fleet, the estimate and its own state; ``model()`` gives the running
     robot model and its hash (an installed calibration replaces them)."""
 
-    def __init__(self, model: Callable[[], tuple[Robot, str]], fleet: FleetLink, estimator: Estimator,
-                 estop: EStopLatch, runner: MoveRunner, jogs: JogLeases, tether: TetherControl,
-                 config: ServiceConfig) -> None:
-        self.model = model
-        self.fleet = fleet
-        self.estimator = estimator
-        self.estop = estop
-        self.runner = runner
-        self.jogs = jogs
-        self.tether = tether
-        self.config = config
+    model: Callable[[], tuple[Robot, str]]
+    fleet: FleetLink
+    estimator: Estimator
+    estop: EStopLatch
+    runner: MoveRunner
+    jogs: JogLeases
+    tether: TetherControl
+    config: ServiceConfig
 
     @property
     def robot(self) -> Robot:
