@@ -21,12 +21,12 @@ from pathlib import Path
 import pytest
 from helpers.fleet import ROBOT_FILE, SITE_FILE, START_M, TRUCK_FILES
 
+pytestmark = pytest.mark.hil
+
 PARENT = """
 import json, os, sys, threading, time
 from pathlib import Path
 from hil.fleet import HilFleet
-
-pytestmark = pytest.mark.hil
 
 robot, trucks, site, workdir, start = json.loads(sys.argv[1])
 fleet = HilFleet(Path(robot), [Path(t) for t in trucks], Path(site), Path(workdir), tuple(start))
