@@ -31,6 +31,8 @@ from coordinator.model.statics import Wrench, cable_tensions, equilibrium_feasib
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 FAST = {"optimiser_samples": 60, "check_samples": 250}
+# Tests of the planner's logic (a zone avoided, a condition honoured), not of how good its optimum is.
+LOGIC = {"optimiser_samples": 40}
 
 
 def _paper_trucks_m(robot: Robot) -> np.ndarray:
@@ -120,7 +122,7 @@ def test_the_paper_placement_covers_its_rule_of_thumb_triangle_but_not_a_margin(
 def test_equilibrium_only_plan_is_held_with_non_negative_tensions(paper_robot: Robot) -> None:
     """The paper's own workspace (tensions >= 0, no upper limit, no length limits) as the coverage test."""
     area = _midpoint_triangle_m(_paper_trucks_m(paper_robot)) * 1.2
-    request = _request(area, paper_robot, margin_m=0.5, equilibrium_only=True)
+    request = _request(area, paper_robot, margin_m=0.5, equilibrium_only=True, **LOGIC)
     plan = plan_deployment(request)
     assert plan.covered
     _check_robot_file(plan, request)
@@ -153,7 +155,7 @@ def test_no_park_zone_over_the_natural_spot_moves_the_truck(paper_robot: Robot) 
     area = _midpoint_triangle_m(trucks)
     spot = 1.05 * trucks[2]  # where t3 parks without the zone (a 0.5 m margin grows the paper's triangle a little)
     zone = NoParkZone("crater", spot + np.array([[-6.0, -4.0], [6.0, -4.0], [6.0, 8.0], [-6.0, 8.0]]))
-    request = _request(area, paper_robot, margin_m=0.5, no_park=(zone,))
+    request = _request(area, paper_robot, margin_m=0.5, no_park=(zone,), **LOGIC)
     plan = plan_deployment(request)
     assert plan.covered
     assert np.all(signed_distance_m(zone.polygon_m, plan.placement.trucks_m) >= request.clearance_m - 1e-9)

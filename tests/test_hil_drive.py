@@ -33,6 +33,7 @@ def bench() -> Iterator[tuple[DriveHost, EmulatedDrive, canopen.Network, BaseNod
     drive = host.add_drive(NODE, MotorParams(negative_switch_counts=-5000.0))
     host.start()
     network = canopen.Network(can.Bus(interface="virtual", channel=channel))
+    network.NOTIFIER_CYCLE = 0.05  # its reader thread ends within this at disconnect (1 s by default)
     network.connect()
     node = BaseNode402(NODE, str(EDS_PATH))
     network.add_node(node)
