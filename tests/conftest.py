@@ -21,3 +21,11 @@ def paper_robot() -> Robot:
 def square_robot() -> Robot:
     """The four-pair example."""
     return load_robot(EXAMPLES / "square-4pair.toml")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """With pytest-xdist (``-n 2 --dist loadgroup``) the multi-process HIL tests run one at a time on one
+    worker, beside the in-process tests on the other: two HIL fleets never share the machine."""
+    for item in items:
+        if item.get_closest_marker("hil") is not None:
+            item.add_marker(pytest.mark.xdist_group("hil"))

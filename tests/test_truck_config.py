@@ -34,7 +34,14 @@ def _set(path: str, value: object):
     return mutate
 
 
-_DELETE = object()
+class _Deleted:
+    """The value that removes a field from the truck file (its repr names the test case)."""
+
+    def __repr__(self) -> str:
+        return "<deleted>"
+
+
+_DELETE = _Deleted()
 
 BAD_INPUTS = [
     ("truck_id", _DELETE, "truck_id: missing required field"),
