@@ -34,6 +34,13 @@ BOOT_TIMEOUT_S = 2.0  # start(): each drive's boot-up and configuration
 HEALTHY_MAX_STALL_S = 0.5  # healthy(): the last control cycle at most this old
 
 
+class UnknownWinch(TruckError, KeyError):
+    """A command or call names a winch this truck does not have; the message names it and the known ones."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 class BusLost(TruckError, RuntimeError):
     """The truck's CAN bus failed (adapter gone, pty closed, interface down); the message says what the host
     could not do about its drives."""
@@ -113,12 +120,12 @@ class TruckAgent:
         self.loop.start()
 
     def executor(self, winch: str) -> WinchExecutor:
-        """The executor of one winch; unknown names raise KeyError naming the known ones."""
+        """The executor of one winch; an unknown name raises UnknownWinch naming the known ones."""
         try:
             return self.executors[winch]
         except KeyError:
-            raise KeyError(f"truck {self.config.truck_id} has no winch {winch!r}; "
-                           f"known: {', '.join(self.executors)}") from None
+            raise UnknownWinch(f"truck {self.config.truck_id} has no winch {winch!r}; "
+                               f"known: {', '.join(self.executors)}") from None
 
     def healthy(self, max_stall_s: float = HEALTHY_MAX_STALL_S) -> bool:
         """True while the bus works and the control cycle runs, its last cycle at most ``max_stall_s`` old.

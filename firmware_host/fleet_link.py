@@ -29,7 +29,7 @@ from typing import Any
 import zenoh
 
 from firmware_host import wire as p
-from firmware_host.agent import TruckAgent
+from firmware_host.agent import TruckAgent, UnknownWinch
 from firmware_host.can.drive import DriveError
 from firmware_host.control.executor import MotionRefused, WinchStatus
 from firmware_host.control.playback import PlaybackError, TrajectoryPlayback
@@ -232,11 +232,13 @@ class TruckFleetLink:
         body = verdict.message.body
         try:
             self._dispatch(body)
-        except (PlaybackError, TrajectoryError, MotionRefused, DriveError, KeyError) as error:
+        except (PlaybackError, TrajectoryError, MotionRefused, DriveError, UnknownWinch) as error:
             winch = getattr(body, "winch", "")
             self.report_fault(winch, f"{type(body).__struct_config__.tag}_refused", str(error))
 
     def _dispatch(self, body: Any) -> None:
+        if getattr(body, "winch", ""):  # a winch this truck lacks: refused before anything acts (a Reset too)
+            self.agent.executor(body.winch)
         now_s = self.clock.now()
         with self._lock:
             if isinstance(body, p.SetModel):

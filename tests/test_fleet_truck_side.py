@@ -203,3 +203,20 @@ def test_a_latched_fault_is_published_at_once_not_at_the_next_telemetry(truck_si
               "its next telemetry in 30 s")
     fault = next(f for f in side.faults if f.truck == "t1")
     assert fault.winch == "w1" and "2310" in fault.message.lower()
+
+
+@pytest.mark.timeout(60)
+def test_a_command_naming_an_unknown_winch_is_refused_before_it_acts(truck_side):
+    """A validly signed Reset of a winch the truck lacks must not clear its e-stop latch (it did: the latch
+    was cleared first, then the KeyError died in a job thread); a Home of one is refused out loud too."""
+    side = truck_side
+    side.send("t1", p.EStop("test"))
+    wait_for(lambda: side.links["t1"].estop_latched, 10.0, "t1's e-stop latched")
+    side.send("t1", p.Reset("w9"))
+    side.send("t1", p.Home("w9", 10.0))
+    for code in ("reset_refused", "home_refused"):
+        fault = wait_for(lambda code=code: next((f for f in side.faults if f.code == code), None), 10.0, code)
+        assert fault.truck == "t1" and fault.winch == "w9" and "has no winch 'w9'; known: w1" in fault.message
+    assert side.links["t1"].estop_latched
+    side.send("t1", p.Reset("w1"))
+    wait_for(lambda: not side.links["t1"].estop_latched, 10.0, "a Reset of its own winch clears the latch")
