@@ -427,3 +427,22 @@ def test_no_corruption_of_a_signed_command_is_accepted(data):
 def test_arbitrary_bytes_never_raise(junk):
     verdict = Rig().verifier.verify(junk, KEY)
     assert not verdict.accepted and verdict.reason == p.Reason.MALFORMED
+
+
+def test_an_oversized_payload_is_refused_before_it_is_decoded():
+    """A validly signed request larger than MAX_PAYLOAD_BYTES (here a 300 kB robot file) is refused as
+    oversized by the verifier (before decoding and MAC) and by unpack; the largest chunk still passes."""
+    rig = Rig()
+    operators = p.CommandVerifier(rig.ring, clock=rig.clock, expected=p.OperatorRequest)
+    request_key = p.coordinator_request_key(SITE)
+    payload = rig.outbox.pack(request_key, p.InstallRobotRequest("#" * 300_000))
+    assert len(payload) > p.MAX_PAYLOAD_BYTES
+    verdict = operators.verify(payload, request_key)
+    assert not verdict.accepted and verdict.reason == p.Reason.OVERSIZED, verdict
+    assert str(p.MAX_PAYLOAD_BYTES) in verdict.detail
+    with pytest.raises(p.ProtocolError) as error:
+        p.unpack(payload, request_key)
+    assert error.value.reason == p.Reason.OVERSIZED
+    largest = p.TrajectoryChunk("m" * 64, "w1", "f" * 64, 1, 1e9, 0.004, [123.456789] * p.MAX_CHUNK_SAMPLES,
+                                [-1.2345678] * p.MAX_CHUNK_SAMPLES, True)
+    assert rig.verifier.verify(rig.send(largest), KEY).accepted  # the largest legitimate payload still passes

@@ -22,7 +22,7 @@ import msgspec
 from firmware_host.wire.errors import ProtocolError, Reason
 from firmware_host.wire.key_expressions import check_name
 from firmware_host.wire.key_file import Keyring
-from firmware_host.wire.messages import PROTOCOL_VERSION, AnyMessage, Auth, Envelope, Header
+from firmware_host.wire.messages import MAX_PAYLOAD_BYTES, PROTOCOL_VERSION, AnyMessage, Auth, Envelope, Header
 
 MAC_DOMAIN = b"RDCR-MAC-1\x00"
 
@@ -122,8 +122,12 @@ def payload_bytes(payload: Any) -> bytes:
 
 
 def decode_envelope(payload: Any) -> tuple[Envelope, bytes, bytes]:
+    """The envelope and its exact header and body bytes; ProtocolError if oversized or malformed."""
+    data = payload_bytes(payload)
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(Reason.OVERSIZED, f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD_BYTES}")
     try:
-        envelope = _ENVELOPE_DECODER.decode(payload_bytes(payload))
+        envelope = _ENVELOPE_DECODER.decode(data)
     except (msgspec.DecodeError, msgspec.ValidationError) as error:
         raise ProtocolError(Reason.MALFORMED, f"envelope: {error}") from None
     return envelope, bytes(envelope.header), bytes(envelope.body)

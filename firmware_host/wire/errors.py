@@ -19,6 +19,7 @@ class Reason:
 
     ACCEPTED = "accepted"
     MALFORMED = "malformed"  # not msgpack, wrong schema, bad field value (NaN, out of range, ...)
+    OVERSIZED = "oversized"  # larger than MAX_PAYLOAD_BYTES: refused before decoding and before the MAC
     WRONG_VERSION = "wrong_version"
     WRONG_TYPE = "wrong_type"  # a valid message that is not accepted on this key
     UNSIGNED = "unsigned"

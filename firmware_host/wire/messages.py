@@ -32,6 +32,9 @@ DEFAULT_HEARTBEAT_PERIOD_S = 0.5
 # on it, a guided calibration reads no mark from it.
 DEFAULT_TELEMETRY_MAX_AGE_S = 0.4
 MAX_CHUNK_SAMPLES = 10_000
+# No payload is larger (the largest chunk, MAX_CHUNK_SAMPLES samples, packs to about 180 kB): a larger one is
+# refused before it is decoded or its MAC computed.
+MAX_PAYLOAD_BYTES = 256 * 1024
 _HASH = re.compile(r"^[0-9a-f]{64}$")
 
 Name = Annotated[str, msgspec.Meta(pattern=NAME.pattern)]
