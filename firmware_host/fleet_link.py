@@ -35,6 +35,7 @@ from firmware_host.control.executor import MotionRefused, WinchStatus
 from firmware_host.control.playback import PlaybackError, TrajectoryPlayback
 from firmware_host.control.trajectory import TrajectoryError
 from firmware_host.gnss import GnssError, measure_position
+from firmware_host.runtime.estop_latch import EStopLatch
 from firmware_host.runtime.scheduling import realtime_threads
 from firmware_host.wire.key_file import Keyring, load_keyring
 from firmware_host.wire.transport import open_session, undeclare_all
@@ -66,7 +67,8 @@ class TruckFleetLink:
         self.verifier = p.CommandVerifier(keyring, clock=self.clock.now)
         self.owns_session = False
         self.robot_hash = ""
-        self.estop_latched = False
+        # Persisted like the coordinator's: a restarted agent stays latched until a Reset.
+        self.estop = EStopLatch(agent.config.state_dir / f"{self.truck}-estop.json")
         self.playbacks: dict[str, TrajectoryPlayback] = {}
         self._lock = threading.Lock()
         self._jobs = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rdcr-fleet-job")
@@ -252,7 +254,7 @@ class TruckFleetLink:
                 for playback in self._playbacks_of(body.move_id or None):
                     playback.stop(now_s)
             elif isinstance(body, p.EStop):
-                self.estop_latched = True
+                self._set_estop(True, body.reason or "e-stop")
                 for playback in self.playbacks.values():  # the coordinator's pull-in usually came first
                     if not playback.pull_in(now_s + p.QUICK_STOP_LEAD_S, now_s):
                         playback.stop(now_s)  # not started yet (or already ramping): it never starts
@@ -261,7 +263,7 @@ class TruckFleetLink:
                         self.agent.executor(name).hold()
                 log.error("truck %s: e-stop latched: %s", self.truck, body.reason or "no reason given")
             elif isinstance(body, p.Reset):
-                self.estop_latched = False
+                self._set_estop(False)
                 names = [body.winch] if body.winch else list(self.agent.executors)
                 for name in names:
                     self._jobs.submit(self._reset_winch, name)
@@ -276,6 +278,17 @@ class TruckFleetLink:
             elif isinstance(body, p.Home):
                 self._refuse_if_latched("home")
                 self._jobs.submit(self._home_winch, body.winch, body.length_m)
+
+    @property
+    def estop_latched(self) -> bool:
+        """True from an EStop until a Reset, across agent restarts."""
+        return self.estop.latched
+
+    def _set_estop(self, latched: bool, reason: str = "") -> None:
+        try:
+            self.estop.set(latched, reason)
+        except OSError as error:  # latched (or cleared) in memory all the same
+            log.error("truck %s: e-stop latch not persisted to %s: %s", self.truck, self.estop.path, error)
 
     def _refuse_if_latched(self, what: str) -> None:
         if self.estop_latched:

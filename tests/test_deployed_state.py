@@ -12,9 +12,9 @@ from pathlib import Path
 from helpers.geometry import EXAMPLES
 
 from coordinator.model.robot import load_robot
-from coordinator.service.estop_latch import EStopLatch
 from coordinator.service.installed_model import InstalledModelStore
 from firmware_host.control.homing_state import HomingStore, check_homing
+from firmware_host.runtime.estop_latch import EStopLatch
 
 OLD_HOMING_RECORD = ('{"winch": "w1", "identity": [16962, 16, 1, 7], "token": 24301, "counts": 123456, '
                      '"length_m": 12.5, "method": "current position", "homed_at_s": 1765000000.0, '

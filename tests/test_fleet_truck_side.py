@@ -23,6 +23,7 @@ from firmware_host.agent import TruckAgent
 from firmware_host.config import load_truck_config
 from firmware_host.fleet_link import TruckFleetLink
 from firmware_host.runtime.clock import Clock
+from firmware_host.runtime.estop_latch import EStopLatch
 from firmware_host.wire.key_file import generate_key_file
 from firmware_host.wire.transport import free_tcp_endpoint, open_session
 from hil.site_world import SiteWorld
@@ -220,3 +221,24 @@ def test_a_command_naming_an_unknown_winch_is_refused_before_it_acts(truck_side)
     assert side.links["t1"].estop_latched
     side.send("t1", p.Reset("w1"))
     wait_for(lambda: not side.links["t1"].estop_latched, 10.0, "a Reset of its own winch clears the latch")
+
+
+@pytest.mark.timeout(60)
+def test_a_trucks_estop_latch_survives_an_agent_restart(truck_side):
+    """An e-stop latched on a truck is still latched when its agent's fleet link starts again (it was kept
+    in memory only): moves and jogs stay refused until a Reset, which clears the kept latch too."""
+    side = truck_side
+    side.send("t1", p.EStop("drill"))
+    wait_for(lambda: side.links["t1"].estop_latched, 10.0, "t1's e-stop latched")
+    old = side.links["t1"]
+    session = old.session
+    old.close()
+    side.links["t1"] = restarted = TruckFleetLink(side.agents["t1"], session, SITE, side.keyring)
+    restarted.start()
+    assert restarted.estop_latched and restarted.estop.reason == "drill"
+    side.send("t1", p.Jog("w1", 0.05, side.clock.now() + 0.5))
+    fault = wait_for(lambda: next((f for f in side.faults if f.code == "jog_refused"), None), 10.0, "jog refused")
+    assert "e-stop latched" in fault.message
+    side.send("t1", p.Reset())
+    wait_for(lambda: not restarted.estop_latched, 10.0, "the Reset")
+    assert not EStopLatch(restarted.estop.path).latched  # what the next restart reads

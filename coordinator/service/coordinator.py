@@ -33,12 +33,12 @@ from coordinator.motion.planner import MotionLimits, PathRefusal, plan_path
 from coordinator.service.audit import AuditLog
 from coordinator.service.config import ServiceConfig, default_state_dir
 from coordinator.service.estimator import Estimator, PairReading
-from coordinator.service.estop_latch import EStopLatch
 from coordinator.service.fleet_link import FleetLink
 from coordinator.service.installed_model import InstalledModelStore
 from coordinator.service.preconditions import Preconditions
 from coordinator.service.tether import TetherControl
 from firmware_host import wire as p
+from firmware_host.runtime.estop_latch import EStopLatch
 from firmware_host.wire.key_file import Keyring
 from firmware_host.wire.transport import undeclare_all
 

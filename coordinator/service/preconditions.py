@@ -11,10 +11,10 @@ from coordinator.model.robot import Robot
 from coordinator.motion.path_runner import JogLeases, MoveRunner
 from coordinator.service.config import ServiceConfig
 from coordinator.service.estimator import Estimator
-from coordinator.service.estop_latch import EStopLatch
 from coordinator.service.fleet_link import FleetLink
 from coordinator.service.tether import TetherControl
 from firmware_host import wire as p
+from firmware_host.runtime.estop_latch import EStopLatch
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The coordinator's e-stop latch, persisted so that a restart stays latched until a fleet-wide Reset."""
+"""An e-stop latch persisted so that a restarted service stays latched until a Reset (coordinator and trucks)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from firmware_host.runtime.atomic_write import write_text_atomically
 
 
 class EStopLatch:
-    """The coordinator's e-stop latch, persisted (atomically) so that a restart stays latched."""
+    """An e-stop latch kept in ``path`` (written atomically): a restart stays latched; an unreadable file latches."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -32,4 +32,5 @@ class EStopLatch:
             self.latched, self.reason = latched, reason
             data = {"latched": latched, "reason": reason,
                     "time_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             write_text_atomically(self.path, json.dumps(data))
