@@ -263,7 +263,8 @@ class TruckFleetLink:
                         self.agent.executor(name).hold()
                 log.error("truck %s: e-stop latched: %s", self.truck, body.reason or "no reason given")
             elif isinstance(body, p.Reset):
-                self._set_estop(False)
+                if not body.winch:  # the truck's latch: only a Reset of the whole truck clears it
+                    self._set_estop(False)
                 names = [body.winch] if body.winch else list(self.agent.executors)
                 for name in names:
                     self._jobs.submit(self._reset_winch, name)

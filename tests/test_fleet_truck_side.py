@@ -219,8 +219,22 @@ def test_a_command_naming_an_unknown_winch_is_refused_before_it_acts(truck_side)
         fault = wait_for(lambda code=code: next((f for f in side.faults if f.code == code), None), 10.0, code)
         assert fault.truck == "t1" and fault.winch == "w9" and "has no winch 'w9'; known: w1" in fault.message
     assert side.links["t1"].estop_latched
+    side.send("t1", p.Reset())
+    wait_for(lambda: not side.links["t1"].estop_latched, 10.0, "a Reset of the truck clears the latch")
+
+
+@pytest.mark.timeout(60)
+def test_a_reset_of_one_winch_leaves_the_trucks_estop_latched(truck_side):
+    """Reset clears only what it names: a winch's reset clears that winch's fault, not the truck's e-stop."""
+    side = truck_side
+    side.send("t1", p.EStop("test"))
+    wait_for(lambda: side.links["t1"].estop_latched, 10.0, "t1's e-stop latched")
     side.send("t1", p.Reset("w1"))
-    wait_for(lambda: not side.links["t1"].estop_latched, 10.0, "a Reset of its own winch clears the latch")
+    side.send("t1", p.Jog("w1", 0.05, side.clock.now() + 0.5))  # after the Reset: refused while still latched
+    fault = wait_for(lambda: next((f for f in side.faults if f.code == "jog_refused"), None), 10.0, "jog refused")
+    assert "e-stop latched" in fault.message and side.links["t1"].estop_latched
+    side.send("t1", p.Reset())
+    wait_for(lambda: not side.links["t1"].estop_latched, 10.0, "a Reset of the truck clears the latch")
 
 
 @pytest.mark.timeout(60)
