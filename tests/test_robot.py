@@ -35,6 +35,16 @@ def test_missing_pair_field_names_pair_and_field(field: str) -> None:
     assert "site.toml" in message and "pair 2 (t2/w1)" in message and f"'{field}'" in message
 
 
+@pytest.mark.parametrize("bad", ["t\n1", "t1\x00", "t\u202e1", "t\t1", ""])
+def test_a_truck_name_with_control_or_bidi_characters_is_refused(bad: str) -> None:
+    """#13: names with a newline, NUL, tab or right-to-left override were accepted (and reached logs, key
+    expressions and the status table)."""
+    data = example_data("paper-triangle")
+    data["pair"][0]["truck"] = bad
+    message = _error(data)
+    assert "pair 1" in message and ".truck" in message and "printable name" in message and repr(bad) in message
+
+
 @pytest.mark.parametrize("field", ["truck", "winch"])
 def test_missing_name_field_names_pair_index(field: str) -> None:
     data = example_data("paper-triangle")

@@ -55,9 +55,11 @@ def vector_pair(value: Any, source: str, context: str) -> np.ndarray:
 
 
 def name(value: Any, source: str, context: str) -> str:
-    """A non-empty name without '/' or surrounding spaces."""
-    if not isinstance(value, str) or not value or "/" in value or value.strip() != value:
-        raise InputError(f"{where(source, context)}: expected a non-empty name without '/' or spaces, got {value!r}")
+    """A non-empty, printable name without '/' or surrounding spaces (no control or bidi-override characters)."""
+    if (not isinstance(value, str) or not value or "/" in value or value.strip() != value
+            or not value.isprintable()):
+        raise InputError(f"{where(source, context)}: expected a non-empty printable name without '/' or surrounding "
+                         f"spaces, got {value!r}")
     return value
 
 
