@@ -404,6 +404,10 @@ def load_truck_config(path: str | Path) -> TruckConfig:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as error:
         raise TruckConfigError(f"{path}: cannot read: {error.strerror or error}") from None
+    except UnicodeDecodeError as error:
+        raise TruckConfigError(f"{path}: not UTF-8 text (byte {error.start})") from None
     except tomllib.TOMLDecodeError as error:
         raise TruckConfigError(f"{path}: not valid TOML: {error}") from None
+    except RecursionError:
+        raise TruckConfigError(f"{path}: not valid TOML: nested too deeply") from None
     return parse_truck_config(data, path)

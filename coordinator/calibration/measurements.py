@@ -21,7 +21,6 @@ redundant equation each (self-calibration). Lengths are free lengths, as in the 
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -179,15 +178,7 @@ def parse_measurements(data: Mapping[str, Any], source: str = "<measurements>") 
 def load_measurements(path: str | Path) -> Measurements:
     """Read and validate a measurement file; every problem is an InputError naming the file and field."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise InputError(f"cannot read measurement file {path}: {error.strerror or error}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path}: not valid TOML: {error}") from None
-    return parse_measurements(data, source=str(path))
+    return parse_measurements(validate.load_toml(path, "measurement file"), source=str(path))
 
 
 def measurements_to_dict(measurements: Measurements) -> dict[str, Any]:

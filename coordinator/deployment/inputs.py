@@ -13,9 +13,7 @@ property, and is converted to the site's local frame.
 
 from __future__ import annotations
 
-import json
 import math
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -24,6 +22,7 @@ import numpy as np
 
 from coordinator.deployment.coverage import DeploymentRequest, NoParkZone
 from coordinator.errors import InputError
+from coordinator.model import validate
 from coordinator.model.geodesy import LocalFrame
 from coordinator.model.robot import Robot, parse_robot, robot_to_dict
 from coordinator.model.site import Site, validate_polygon
@@ -36,10 +35,7 @@ WIND_DIRECTIONS = 8
 
 
 def _zones_from_toml(path: Path, text: str) -> tuple[NoParkZone, ...]:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path}: not valid TOML: {error}") from None
+    data = validate.parse_toml(text, path)
     unknown = set(data) - {"zone"}
     if unknown:
         raise InputError(f"{path}: unknown top-level field(s) {sorted(unknown)} (expected [[zone]] tables)")
@@ -88,10 +84,7 @@ def _geojson_polygons(node: Any, path: Path, name: str) -> list[tuple[str, Any]]
 
 
 def _zones_from_geojson(path: Path, text: str, frame: LocalFrame) -> tuple[NoParkZone, ...]:
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise InputError(f"{path}: not valid JSON: {error}") from None
+    data = validate.parse_json(text, path)
     zones = []
     for name, ring in _geojson_polygons(data, path, "zone-1"):
         if not isinstance(ring, list) or not all(isinstance(p, list) and len(p) in (2, 3) for p in ring):
@@ -113,10 +106,7 @@ def _zones_from_geojson(path: Path, text: str, frame: LocalFrame) -> tuple[NoPar
 def load_no_park_zones(path: str | Path, frame: LocalFrame) -> tuple[NoParkZone, ...]:
     """No-park zones from a TOML (local metres) or GeoJSON (lon/lat, converted with ``frame``) file."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise InputError(f"cannot read no-park file {path}: {error.strerror or error}") from None
+    text = validate.read_text(path, "no-park file")
     if path.suffix.lower() in (".geojson", ".json"):
         return _zones_from_geojson(path, text, frame)
     if path.suffix.lower() == ".toml":

@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -311,15 +310,7 @@ def parse_robot(data: Mapping[str, Any], source: str = "<robot>") -> Robot:
 def load_robot(path: str | Path) -> Robot:
     """Read and validate a robot file; every problem is an InputError naming the file and field."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise InputError(f"cannot read robot file {path}: {error.strerror or error}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path}: not valid TOML: {error}") from None
-    return parse_robot(data, source=str(path))
+    return parse_robot(validate.load_toml(path, "robot file"), source=str(path))
 
 
 # ----------------------------------------------------------------------------------------- saving

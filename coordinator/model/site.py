@@ -23,8 +23,6 @@ The polygon is kept as a list of [x, y] metres, counter-clockwise, without a rep
 
 from __future__ import annotations
 
-import json
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,11 +118,9 @@ def validate_polygon(points: Any, source: str, context: str) -> np.ndarray:
 def _geojson_ring(path: Path, source: str) -> list[list[float]]:
     """The outer ring [[lon, lat], ...] of the single polygon in a GeoJSON file."""
     try:
-        data = json.loads(path.read_text())
-    except OSError as error:
-        raise InputError(f"{source}: search_area.geojson: cannot read {path}: {error.strerror or error}") from None
-    except json.JSONDecodeError as error:
-        raise InputError(f"{source}: search_area.geojson: {path} is not valid JSON: {error}") from None
+        data = validate.parse_json(validate.read_text(path, "GeoJSON file"), path)
+    except InputError as error:
+        raise InputError(f"{source}: search_area.geojson: {error}") from None
     geometry = data
     if isinstance(data, Mapping) and data.get("type") == "FeatureCollection":
         features = data.get("features")
@@ -252,15 +248,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>", base_dir: Path |
 def load_site(path: str | Path) -> Site:
     """Read and validate a site file; every problem is an InputError naming the file and field."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as error:
-        raise InputError(f"cannot read site file {path}: {error.strerror or error}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path}: not valid TOML: {error}") from None
-    return parse_site(data, source=str(path), base_dir=path.parent)
+    return parse_site(validate.load_toml(path, "site file"), source=str(path), base_dir=path.parent)
 
 
 def site_to_dict(site: Site) -> dict[str, Any]:

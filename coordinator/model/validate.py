@@ -5,14 +5,61 @@ Each raises ``InputError`` with a message naming the file (``source``) and the f
 
 from __future__ import annotations
 
+import json
 import math
+import tomllib
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from coordinator.errors import InputError
 
+# No input file of ours is near this (robot, site and measurement files are a few kB; a GeoJSON area some kB).
+MAX_INPUT_FILE_BYTES = 16 * 1024 * 1024
+
+
+def read_text(path: Path, what: str) -> str:
+    """The UTF-8 text of an input file; InputError naming the file (and the line) when it cannot be read,
+    is larger than ``MAX_INPUT_FILE_BYTES`` or is not UTF-8."""
+    try:
+        data = path.read_bytes() if path.stat().st_size <= MAX_INPUT_FILE_BYTES else None
+    except OSError as error:
+        raise InputError(f"cannot read {what} {path}: {error.strerror or error}") from None
+    if data is None:
+        raise InputError(f"{path}: larger than any {what} ({MAX_INPUT_FILE_BYTES} bytes at most)")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line = data[:error.start].count(b"\n") + 1
+        raise InputError(f"{path}: not UTF-8 text (line {line}, byte {error.start})") from None
+
+
+def parse_toml(text: str, path: str | Path) -> dict[str, Any]:
+    """TOML ``text`` of ``path`` (a file, or what else it came from); InputError naming it when the text is not
+    valid TOML."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise InputError(f"{path}: not valid TOML: {error}") from None
+    except RecursionError:
+        raise InputError(f"{path}: not valid TOML: nested too deeply") from None
+
+
+def parse_json(text: str, path: str | Path) -> Any:
+    """JSON ``text`` of the file ``path``; InputError naming the file when it is not valid JSON."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as error:
+        raise InputError(f"{path} is not valid JSON: {error}") from None
+    except RecursionError:
+        raise InputError(f"{path} is not valid JSON: nested too deeply") from None
+
+
+def load_toml(path: Path, what: str) -> dict[str, Any]:
+    """An input TOML file: ``read_text`` then ``parse_toml``."""
+    return parse_toml(read_text(path, what), path)
 
 def where(source: str, context: str) -> str:
     """``source: context`` (or ``source`` alone): where in an input file a value sits, for error messages."""

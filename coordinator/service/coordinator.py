@@ -15,7 +15,6 @@ import logging
 import queue
 import threading
 import time
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -25,6 +24,7 @@ import numpy as np
 import zenoh
 
 from coordinator.errors import ClockNotSynchronised, InputError, RdcrError, Refusal, UnknownTruck
+from coordinator.model import validate
 from coordinator.model.kinematics import cable_rates
 from coordinator.model.robot import Robot, parse_robot
 from coordinator.model.site import Site
@@ -447,10 +447,7 @@ class Coordinator:
     def _install_robot(self, request: p.InstallRobotRequest) -> p.OperatorReply:
         """Switch to another model of the same pairs (a calibration): validated, then SetModel to every truck."""
         source = "install_robot request"
-        try:
-            robot = parse_robot(tomllib.loads(request.robot_toml), source=source)
-        except tomllib.TOMLDecodeError as error:
-            raise InputError(f"{source}: not valid TOML: {error}") from None
+        robot = parse_robot(validate.parse_toml(request.robot_toml, source), source=source)
         if robot.keys != self.robot.keys:
             raise InputError(f"{source}: its pairs ({', '.join(robot.keys)}) differ from the running model's "
                              f"({', '.join(self.robot.keys)}); a new pair layout needs a coordinator restart")
