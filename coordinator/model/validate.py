@@ -36,25 +36,24 @@ def read_text(path: Path, what: str) -> str:
         raise InputError(f"{path}: not UTF-8 text (line {line}, byte {error.start})") from None
 
 
+def _parse(text: str, path: str | Path, kind: str, loads: Any, error_type: type[Exception]) -> Any:
+    try:
+        return loads(text)
+    except error_type as error:
+        raise InputError(f"{path}: not valid {kind}: {error}") from None
+    except RecursionError:
+        raise InputError(f"{path}: not valid {kind}: nested too deeply") from None
+
+
 def parse_toml(text: str, path: str | Path) -> dict[str, Any]:
     """TOML ``text`` of ``path`` (a file, or what else it came from); InputError naming it when the text is not
     valid TOML."""
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as error:
-        raise InputError(f"{path}: not valid TOML: {error}") from None
-    except RecursionError:
-        raise InputError(f"{path}: not valid TOML: nested too deeply") from None
+    return _parse(text, path, "TOML", tomllib.loads, tomllib.TOMLDecodeError)
 
 
 def parse_json(text: str, path: str | Path) -> Any:
     """JSON ``text`` of the file ``path``; InputError naming the file when it is not valid JSON."""
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as error:
-        raise InputError(f"{path} is not valid JSON: {error}") from None
-    except RecursionError:
-        raise InputError(f"{path} is not valid JSON: nested too deeply") from None
+    return _parse(text, path, "JSON", json.loads, json.JSONDecodeError)
 
 
 def load_toml(path: Path, what: str) -> dict[str, Any]:
