@@ -45,6 +45,14 @@ def test_a_truck_name_with_control_or_bidi_characters_is_refused(bad: str) -> No
     assert "pair 1" in message and ".truck" in message and "printable name" in message and repr(bad) in message
 
 
+def test_an_integer_beyond_any_float_is_refused_naming_the_field() -> None:
+    """#13: mass_kg as a 400-digit integer ended in an OverflowError traceback."""
+    data = example_data("paper-triangle")
+    data["platform"]["mass_kg"] = 10**400
+    message = _error(data)
+    assert "platform.mass_kg: not a finite number (10000000000000000000... (401 digits))" in message
+
+
 @pytest.mark.parametrize("field", ["truck", "winch"])
 def test_missing_name_field_names_pair_index(field: str) -> None:
     data = example_data("paper-triangle")

@@ -76,9 +76,13 @@ def number(value: Any, source: str, context: str, *, positive: bool = False, min
     """A finite number (not a bool), optionally > 0 or >= ``minimum``; InputError naming where otherwise."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise InputError(f"{where(source, context)}: expected a number, got {value!r}")
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond any float
+        number = math.inf
     if not math.isfinite(number):
-        raise InputError(f"{where(source, context)}: not a finite number ({value!r})")
+        shown = repr(value) if len(repr(value)) <= 40 else f"{repr(value)[:20]}... ({len(repr(value))} digits)"
+        raise InputError(f"{where(source, context)}: not a finite number ({shown})")
     if positive and number <= 0:
         raise InputError(f"{where(source, context)}: must be > 0, got {number}")
     if minimum is not None and number < minimum:
