@@ -15,7 +15,7 @@ from coordinator.calibration.measurements import load_measurements
 from coordinator.cli.main import run
 from coordinator.deployment.inputs import load_no_park_zones
 from coordinator.errors import InputError
-from coordinator.model.robot import load_robot
+from coordinator.model.robot import load_robot, save_robot
 from coordinator.model.site import load_site
 from firmware_host.config import TruckConfigError, load_truck_config
 
@@ -56,3 +56,11 @@ def test_the_cli_exits_2_with_one_line_on_a_non_utf8_robot_file(tmp_path: Path, 
     assert run(["ik", str(path), "0", "0", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not UTF-8 text" in err[0] and "Traceback" not in err[0], err
+
+
+def test_writing_into_a_missing_folder_is_one_clear_input_error(tmp_path: Path) -> None:
+    """#13: an output path in a missing folder ended in a FileNotFoundError traceback."""
+    path = tmp_path / "no-such-folder" / "robot.toml"
+    with pytest.raises(InputError) as error:
+        save_robot(load_robot(EXAMPLES / "paper-triangle.toml"), path)
+    assert str(error.value) == f"cannot write {path}: No such file or directory"

@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomli_w
 
 from coordinator.errors import InputError
 from coordinator.model import validate
@@ -204,10 +203,4 @@ def measurements_to_dict(measurements: Measurements) -> dict[str, Any]:
 
 def save_measurements(measurements: Measurements, path: str | Path, *, overwrite: bool = False) -> Path:
     """Write a measurement file atomically; refuse to replace an existing file unless ``overwrite`` is set."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise InputError(f"{path} exists; refusing to overwrite it (choose another output)")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(tomli_w.dumps(measurements_to_dict(measurements)))
-    tmp.replace(path)
-    return path
+    return validate.save_toml(path, measurements_to_dict(measurements), overwrite=overwrite)

@@ -18,11 +18,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomli_w
 
 from coordinator.errors import InputError
 from coordinator.model import validate
-from firmware_host.runtime.atomic_write import write_text_atomically
 
 GRAVITY_MPS2 = 9.80665
 DEFAULT_PARALLEL_TOLERANCE_M = 1e-3
@@ -350,12 +348,6 @@ def robot_to_dict(robot: Robot) -> dict[str, Any]:
 
 
 def save_robot(robot: Robot, path: str | Path, *, overwrite: bool = False, header: str = "") -> Path:
-    """Write a robot file; refuse to replace an existing file unless ``overwrite`` is set."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise InputError(f"{path} exists; refusing to overwrite it (choose another output or pass --force)")
-    text = tomli_w.dumps(robot_to_dict(robot))
-    if header:
-        text = "".join(f"# {line}\n" for line in header.splitlines()) + text
-    write_text_atomically(path, text)
-    return path
+    """Write a robot file atomically; refuse to replace an existing file unless ``overwrite`` is set."""
+    return validate.save_toml(path, robot_to_dict(robot), overwrite=overwrite, header=header,
+                              refusal_hint="choose another output or pass --force")

@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomli_w
 
 from coordinator.errors import InputError
 from coordinator.model import validate
@@ -274,14 +273,8 @@ def site_to_dict(site: Site) -> dict[str, Any]:
 
 
 def save_site(site: Site, path: str | Path, *, overwrite: bool = False) -> Path:
-    """Write a site file; refuse to replace an existing file unless ``overwrite`` is set."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise InputError(f"{path} exists; refusing to overwrite it (choose another output)")
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(tomli_w.dumps(site_to_dict(site)))
-    tmp.replace(path)
-    return path
+    """Write a site file atomically; refuse to replace an existing file unless ``overwrite`` is set."""
+    return validate.save_toml(path, site_to_dict(site), overwrite=overwrite)
 
 
 __all__ = [

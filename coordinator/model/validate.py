@@ -1,4 +1,5 @@
-"""The validators of every input file and request: finite numbers, vectors, names, with where they sit.
+"""The files the crew gives and gets, and their validators: reading and writing TOML, finite numbers,
+vectors, names, with where they sit.
 
 Each raises ``InputError`` with a message naming the file (``source``) and the field (``context``).
 """
@@ -13,8 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from coordinator.errors import InputError
+from firmware_host.runtime.atomic_write import write_text_atomically
 
 # No input file of ours is near this (robot, site and measurement files are a few kB; a GeoJSON area some kB).
 MAX_INPUT_FILE_BYTES = 16 * 1024 * 1024
@@ -59,6 +62,21 @@ def parse_json(text: str, path: str | Path) -> Any:
 def load_toml(path: Path, what: str) -> dict[str, Any]:
     """An input TOML file: ``read_text`` then ``parse_toml``."""
     return parse_toml(read_text(path, what), path)
+
+
+def save_toml(path: str | Path, data: Mapping[str, Any], *, overwrite: bool = False, header: str = "",
+              refusal_hint: str = "choose another output") -> Path:
+    """Write ``data`` as TOML (``header`` as leading comment lines) atomically; InputError if the file exists
+    and ``overwrite`` is not set, or it cannot be written (a missing folder, say)."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise InputError(f"{path} exists; refusing to overwrite it ({refusal_hint})")
+    text = "".join(f"# {line}\n" for line in header.splitlines()) + tomli_w.dumps(data)
+    try:
+        write_text_atomically(path, text)
+    except OSError as error:
+        raise InputError(f"cannot write {path}: {error.strerror or error}") from None
+    return path
 
 def where(source: str, context: str) -> str:
     """``source: context`` (or ``source`` alone): where in an input file a value sits, for error messages."""
