@@ -49,6 +49,7 @@ import tomli_w
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import Robot, load_robot
 from coordinator.motion.path_runner import MoveState
+from coordinator.sitemap.store import map_file_name
 from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file, load_keyring
 from firmware_host.wire.transport import free_tcp_endpoint
@@ -118,6 +119,16 @@ class HilFleet:
     def site_name(self) -> str:
         """The site's name (the Zenoh key prefix)."""
         return tomllib.loads(self.site_path.read_text())["name"]
+
+    @property
+    def coordinator_state_dir(self) -> Path:
+        """The coordinator's state directory (its e-stop latch, epochs, site map)."""
+        return self.workdir / "coordinator-state"
+
+    @property
+    def site_map_path(self) -> Path:
+        """The coordinator's site map file (``coordinator.sitemap.store.map_file_name``)."""
+        return self.coordinator_state_dir / map_file_name(self.site_name)
 
     # --- preparation ---------------------------------------------------------------------------
     def _hil_truck_files(self) -> dict[str, Path]:
@@ -200,7 +211,7 @@ class HilFleet:
             sys.executable, "-m", "coordinator.service", "--site", str(self.site_path.resolve()),
             "--robot", str(self.robot_path.resolve()), "--keys", str(self.key_path),
             "--listen", self.endpoint, "--audit-log", str(self.workdir / "audit.jsonl"),
-            "--state-dir", str(self.workdir / "coordinator-state"),
+            "--state-dir", str(self.coordinator_state_dir),
             "--max-clock-uncertainty-ms", str(self.max_clock_uncertainty_ms),
             *([] if self.tether_agent is None else ["--tether-agent", self.tether_agent]),
             *([] if self.max_speed_mps is None else ["--max-speed-mps", str(self.max_speed_mps)]),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -20,14 +21,16 @@ from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.polygons import polygon_contains
 from coordinator.model.robot import Robot, load_robot
 from coordinator.model.site import load_site
+from coordinator.sitemap.store import SiteMap, seen_ground
 from firmware_host.wire.key_file import load_keyring
 from hil.fleet import STALL_FAULTS, HilFleet, all_present, status, wait_ready, wait_status
-from hil.physics.measure import PlantLog
+from hil.physics.measure import PlantLog, distance_to_polyline
 
 pytestmark = pytest.mark.hil
 
 RDCR = str(Path(sys.executable).parent / "rdcr")
 SCAN_Z_M = 7.5
+SCAN_SPEED_MPS = 1.0  # the coordinator's limit and the scan's speed: the whole search area in about 90 s
 SCAN_ATTEMPTS = 3
 START_ATTEMPTS = 5
 # The platform follows its plan within centimetres (path deviation): this far beyond the area's edge counts as
@@ -65,7 +68,7 @@ def _t1_winch(data: dict[str, Any]) -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory: pytest.TempPathFactory):
     fleet = HilFleet(ROBOT_FILE, TRUCK_FILES, SITE_FILE, tmp_path_factory.mktemp("cli") / "hil", START_M,
-                     max_clock_uncertainty_ms=CLOCK_BOUND_MS)
+                     max_clock_uncertainty_ms=CLOCK_BOUND_MS, max_speed_mps=SCAN_SPEED_MPS)
     client = None
     try:
         fleet.start()
@@ -159,9 +162,10 @@ def test_a_footprint_planned_scan_covers_the_example_sites_search_area(fleet):
     flown = refused = 0
     while True:
         wait_ready(client)  # resets a stall-tripped fault
-        mark = log.mark()
+        mark, began_utc_s = log.mark(), time.time()
         code, result = rdcr("scan", "site", "--site", str(SITE_FILE), "--robot", str(ROBOT_FILE), "--height",
-                            str(SCAN_Z_M), "--overlap", "0.3", "--wait", timeout_s=400.0)
+                            str(SCAN_Z_M), "--overlap", "0.3", "--speed", str(SCAN_SPEED_MPS), "--wait",
+                            timeout_s=400.0)
         if code == 0:
             break
         assert code == 3, result
@@ -186,6 +190,19 @@ def test_a_footprint_planned_scan_covers_the_example_sites_search_area(fleet):
     frames = frames[np.abs(frames[:, 2] - SCAN_Z_M) < 0.05]  # frames taken at the scan's height
     seen = seen_fraction(frames[:, :2], camera, plan["camera_height_m"], shapely.Polygon(area))
     assert seen >= plan["coverage"] - 0.01, (seen, plan["coverage"])
+    # The coordinator recorded what the camera saw in its site map as the scan flew: key frames whose footprints
+    # cover what the plan reported, at the camera's ground resolution, and none far from the flown path.
+    assert status(client)["coverage"]["error"] == ""
+    with SiteMap(fleet.site_map_path) as site_map:
+        records = [record for record in site_map.coverage() if record.time_s >= began_utc_s]  # this attempt's
+    assert records and {record.camera for record in records} == {camera.name}
+    recorded = shapely.intersection(seen_ground(records), shapely.Polygon(area)).area / shapely.Polygon(area).area
+    assert recorded >= plan["coverage"] - 0.02, (recorded, plan["coverage"])
+    gsd_m = np.array([record.ground_sample_distance_m for record in records])  # most frames at the scan's height
+    assert np.median(gsd_m) == pytest.approx(plan["ground_sample_distance_mm"] * 1e-3, rel=0.01)
+    centres_m = np.array([record.footprint.centroid.coords[0] for record in records]) - camera.mounting_offset_m[:2]
+    ground_track_m = flown.position_m * [1.0, 1.0, 0.0]
+    assert np.max(distance_to_polyline(np.column_stack([centres_m, np.zeros(len(centres_m))]), ground_track_m)) < 0.05
 
 
 def _homed_where_it_is(rdcr: Cli, client: CoordinatorClient, fleet: HilFleet, robot: Robot) -> None:

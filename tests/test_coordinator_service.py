@@ -96,10 +96,13 @@ def test_bad_requests_get_clear_codes(service: ServiceProcess, client: Coordinat
     # A truck the site does not have: invalid input naming the site's trucks.
     jog = client.request(p.JogRequest(truck="t9", winch="w1", rate_mps=0.1, duration_s=1.0))
     assert not jog.ok and jog.code == "invalid_input" and "t9" in jog.message and "t1" in jog.message
+    # A scan's capture naming a camera the robot does not have: refused before any precondition, naming both.
+    scan = client.request(p.PathRequest([(0.0, 0.0, 5.0)], capture=p.ScanCapture("thermal9", 1.0)))
+    assert not scan.ok and scan.code == "invalid_input" and "thermal9" in scan.message and "nadir" in scan.message
 
     assert client.request(p.StatusRequest()).ok  # still serving
     entries = read_audit_log(service.audit_log)[logged:]
-    assert [entry["accepted"] for entry in entries] == [False, False, False, False]
+    assert [entry["accepted"] for entry in entries] == [False, False, False, False, False]
     assert entries[0]["requester"] == "tester" and entries[0]["request"]["type"] == "malformed"
     assert entries[2]["requester"] == "?"  # not even a header
     assert entries[3]["request"] == p.to_builtins(p.JogRequest("t9", "w1", 0.1, 1.0))

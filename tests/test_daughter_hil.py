@@ -14,7 +14,6 @@ import itertools
 import json
 import re
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -48,11 +47,6 @@ def fleet(tmp_path_factory):
         yield fleet, client
 
 
-def _map_path(fleet: HilFleet) -> Path:
-    """The coordinator's site map (its state directory's default)."""
-    return fleet.workdir / "coordinator-state" / "sitemap-paper-example.sqlite"
-
-
 def _rdcr(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
     capsys.readouterr()
     code = run(list(args))
@@ -62,7 +56,7 @@ def _rdcr(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str
 
 def _fleet_flags(fleet: HilFleet) -> list[str]:
     return ["--site-name", fleet.site_name, "--connect", fleet.endpoint, "--keys", str(fleet.key_path),
-            "--map", str(_map_path(fleet))]
+            "--map", str(fleet.site_map_path)]
 
 
 def _without_numbers(text: str) -> str:
@@ -74,7 +68,7 @@ def test_goto_moves_the_platform_above_a_marker_made_with_rdcr_mark(fleet, capsy
     fleet, client = fleet
     for name in ("RDCR_MAP", "RDCR_SITE", "RDCR_CONNECT", "RDCR_KEYS"):
         monkeypatch.delenv(name, raising=False)
-    site_map = str(_map_path(fleet))
+    site_map = str(fleet.site_map_path)
     code, out, err = _rdcr(capsys, "mark", *map(str, MARKER_XY_M), "--kind", "void", "--note", "open void",
                            "--site", str(SITE_FILE), "--map", site_map, "--json")
     assert code == 0, err
@@ -119,7 +113,7 @@ def test_the_deployed_daughters_reports_are_its_track_and_a_survivor_marker(flee
     wait_for(emulator.finished, PATH.duration_s + 30.0, "the daughter at the end of its path", period_s=0.1)
     emulator.stop()
     sent = emulator.reports()
-    with SiteMap(_map_path(fleet)) as site_map:
+    with SiteMap(fleet.site_map_path) as site_map:
         wait_for(lambda: len(site_map.tracks()["d1"]) == len(sent), 5.0, "every report stored")
         track = site_map.tracks()["d1"]
         markers = site_map.markers()
@@ -148,7 +142,7 @@ def test_the_deployed_daughters_reports_are_its_track_and_a_survivor_marker(flee
     assert [(report.marker, report.robot_id) for report in reports] == [("M2", "d1")]
 
     # Drawn and exported: the PNG written, the track a layer of the export with every point.
-    site_map_flags = ["--site", str(SITE_FILE), "--map", str(_map_path(fleet))]
+    site_map_flags = ["--site", str(SITE_FILE), "--map", str(fleet.site_map_path)]
     code, _, err = _rdcr(capsys, "map", "show", "--png", str(tmp_path / "map.png"), *site_map_flags)
     assert code == 0, err
     assert (tmp_path / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -174,12 +168,12 @@ def test_reports_of_an_unregistered_robot_or_from_the_future_are_dropped_and_cou
             # Sent again until counted: the client's routes to the coordinator may take a moment to settle.
             session.put(stranger_key, outbox.pack(stranger_key, stranger))
             session.put(d1_key, outbox.pack(d1_key, future))
-            code, out, err = _rdcr(capsys, "map", "info", "--map", str(_map_path(fleet)), "--json")
+            code, out, err = _rdcr(capsys, "map", "info", "--map", str(fleet.site_map_path), "--json")
             assert code == 0, err
             info = json.loads(out)
             return info if info["dropped"]["unknown_robot"] and info["dropped"]["future_time"] else None
 
-        with SiteMap(_map_path(fleet)) as site_map:
+        with SiteMap(fleet.site_map_path) as site_map:
             points = len(site_map.tracks()["d1"])
         info = wait_for(counted, 10.0, "both reports dropped and counted", period_s=0.2)
     finally:

@@ -915,7 +915,9 @@ def test_refused_payloads_on_a_live_truck_are_counted_logged_and_never_act(live_
         expected[verdict.reason] += 1
     before, since, heard = Counter(live.link.verifier.counts), len(caplog.records), live.heard()
     live.publish(payloads)
-    wait_for(lambda: live.track() and live.heard() >= heard + len(payloads), 15.0, f"{len(payloads)} payloads")
+    # The verifier counts a payload before the link logs it: wait for both.
+    wait_for(lambda: live.track() and live.heard() >= heard + len(payloads)
+             and len(link_records(caplog, since, logging.WARNING)) >= len(payloads), 15.0, f"{len(payloads)} payloads")
     assert Counter(live.link.verifier.counts) - before == expected
     warnings = [record.getMessage() for record in link_records(caplog, since, logging.WARNING)]
     assert len(warnings) == len(payloads), warnings

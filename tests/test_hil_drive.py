@@ -21,6 +21,7 @@ from helpers.waiting import wait_for
 
 from firmware_host.can import cia402 as od
 from firmware_host.can.bus import open_bus
+from firmware_host.can.drive import SDO_RESPONSE_TIMEOUT_S
 from firmware_host.drive_profile import DriveProfile, has_object, load_profile
 from hil.drives.drive import SW_WARNING, DriveHost, EmulatedDrive, MotorParams
 from hil.drives.injection import inject
@@ -49,6 +50,7 @@ def bench(request) -> Iterator[tuple[DriveHost, EmulatedDrive, canopen.Network, 
     network.NOTIFIER_CYCLE = 0.05  # its reader thread ends within this at disconnect (1 s by default)
     network.connect()
     node = BaseNode402(NODE, str(eds))
+    node.sdo.RESPONSE_TIMEOUT = SDO_RESPONSE_TIMEOUT_S  # the truck's, not the library's 0.3 s: a loaded machine
     network.add_node(node)
     try:
         yield host, drive, network, node

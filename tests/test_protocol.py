@@ -406,19 +406,19 @@ def test_wrong_version_and_wrong_type_rejected():
 
 
 def test_previous_protocol_version_refused_by_both_sides():
-    """A version-3 side and a version-4 side refuse each other's payloads, naming both versions."""
-    assert p.PROTOCOL_VERSION == 4
+    """A version-4 side and a version-5 side refuse each other's payloads, naming both versions."""
+    assert p.PROTOCOL_VERSION == 5
     rig = Rig()
-    old_header = p.Header(3, "t1", 7, 1, rig.clock())
+    old_header = p.Header(4, "t1", 7, 1, rig.clock())
     old_report = msgspec.msgpack.encode(p.Envelope(msgspec.Raw(msgspec.msgpack.encode(old_header)),
                                                    msgspec.Raw(msgspec.msgpack.encode(p.EStop()))))
     with pytest.raises(p.ProtocolError) as error:
         p.unpack(old_report, KEY)
     assert error.value.reason == p.Reason.WRONG_VERSION
-    assert str(error.value) == "wrong_version: protocol version 3 from t1, expected 4"
-    old_command = signed_raw_body(rig, p.to_builtins(p.EStop()), p.Header(3, "coordinator", 7, 1, rig.clock()))
+    assert str(error.value) == "wrong_version: protocol version 4 from t1, expected 5"
+    old_command = signed_raw_body(rig, p.to_builtins(p.EStop()), p.Header(4, "coordinator", 7, 1, rig.clock()))
     verdict = rig.check(old_command, p.Reason.WRONG_VERSION)
-    assert verdict.detail == "protocol version 3 from coordinator, expected 4"
+    assert verdict.detail == "protocol version 4 from coordinator, expected 5"
 
 
 def test_verifier_accepts_zenoh_bytes_and_counts_every_outcome():

@@ -151,7 +151,10 @@ def test_export_writes_geojson_and_kml_and_show_draws_coverage(capsys, state_dir
     assert cyan_pixels(tmp_path / "after.png") > 2000  # the 20 m x 8 m footprint, shaded
 
     info = rdcr_json(capsys, "map", "info")
-    assert info["coverage"] == {"records": 1, "covered_m2": 160.0}
+    area = shapely.Polygon(load_site(SITE_FILE).search_area_m)
+    seen_of_area = shapely.intersection(area, shapely.box(-10.0, -8.0, 10.0, 0.0)).area / area.area
+    assert info["coverage"] == {"records": 1, "covered_m2": 160.0, "search_area_fraction": pytest.approx(seen_of_area)}
+    assert 0.05 < seen_of_area < 1.0
     assert info["robots"] == {"d1": 0} and info["markers"]["by_kind"]["survivor"] == 1
 
 

@@ -32,7 +32,7 @@ import shapely
 
 from coordinator.cli.fleet import format_status
 from coordinator.cli.main import CommandResult, Quantity
-from coordinator.cli.scan import format_plan
+from coordinator.cli.scan import format_plan, scan_capture
 from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError, Refusal
 from coordinator.model import limits
@@ -42,6 +42,8 @@ from coordinator.model.site import load_site
 from coordinator.motion.path_runner import MoveState
 from coordinator.motion.planner import MotionLimits, PlannerConfig
 from coordinator.search.coverage import CoveragePlan, plan_coverage
+from coordinator.sitemap.plot import plot_site_map
+from coordinator.sitemap.store import SiteMap, seen_ground
 from firmware_host import wire as p
 from firmware_host.wire.key_file import load_keyring
 from hil.physics.measure import PlantLog, deviation_stats, distance_to_polyline
@@ -70,7 +72,10 @@ class DemoResult:
     deviation_p99_m: float
     deviation_max_m: float
     final_error_m: float
+    frames_recorded: int  # camera frames the coordinator recorded in the site map during the scan
+    recorded_coverage: float  # the fraction of the search area those frames' footprints cover
     plot_path: Path | None
+    map_plot_path: Path | None
     workdir: Path
 
     def summary(self) -> dict[str, Any]:
@@ -83,13 +88,16 @@ class DemoResult:
             "path_deviation_mm": {"rms": self.deviation_rms_m * 1e3, "p99": self.deviation_p99_m * 1e3,
                                   "max": self.deviation_max_m * 1e3},
             "final_error_mm": self.final_error_m * 1e3,
-            "plot": str(self.plot_path) if self.plot_path else None, "workdir": str(self.workdir),
+            "site_map": {"frames_recorded": self.frames_recorded, "recorded_coverage": self.recorded_coverage},
+            "plot": str(self.plot_path) if self.plot_path else None,
+            "map_plot": str(self.map_plot_path) if self.map_plot_path else None, "workdir": str(self.workdir),
         }
 
 
 def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_mps: float = DEFAULT_SPEED_MPS,
-             show: Callable[[str], None] = print) -> DemoResult:
-    """Run the demo; ``show`` receives the plan and the live status text. Every process ends before it returns."""
+             show: Callable[[str], None] = print, map_plot_path: Path | None = None) -> DemoResult:
+    """Run the demo; ``show`` receives the plan and the live status text. Every process ends before it returns.
+    ``map_plot_path``: where to draw the site map the scan recorded (``rdcr map show``'s figure)."""
     from hil.fleet import (  # the HIL only for this command
         HilFleet,
         bring_up,
@@ -130,7 +138,8 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
                  f"{plan.speed_mps:.2f} m/s, about {plan.duration_s:.0f} s")
             plant_log = PlantLog(fleet.plant_log_path)
             mark = plant_log.mark()
-            request = p.PathRequest([tuple(map(float, w)) for w in waypoints[1:]], plan.speed_mps)
+            request = p.PathRequest([tuple(map(float, w)) for w in waypoints[1:]], plan.speed_mps,
+                                    capture=scan_capture(plan))
             reply = start_move(client, request, START_ATTEMPTS, show=live, on_refusal=lambda attempt, refused: show(
                 f"scan refused (attempt {attempt} of {START_ATTEMPTS}): {refused.message}"))
             if not reply.ok:
@@ -148,8 +157,15 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
     outside_m = max(0.0, float(np.max(signed_distance_m(site.search_area_m, positions))))
     if plot_path is not None:
         write_plot(plot_path, waypoints, positions, times, records.tension_n, robot.keys, site.search_area_m, plan)
+    with SiteMap(fleet.site_map_path, site) as site_map:
+        frames = site_map.coverage()
+        area = shapely.Polygon(site.search_area_m)
+        recorded_coverage = float(shapely.intersection(seen_ground(frames), area).area / area.area)
+        if map_plot_path is not None:
+            plot_site_map(map_plot_path, site_map, site, robot=robot, scan_height_m=SCAN_HEIGHT_M)
     return DemoResult(waypoints, plan, duration_s, outside_m, deviation.rms_m, deviation.p99_m, deviation.max_m,
-                      float(np.linalg.norm(positions[-1] - waypoints[-1])), plot_path, workdir)
+                      float(np.linalg.norm(positions[-1] - waypoints[-1])), len(frames), recorded_coverage,
+                      plot_path, map_plot_path, workdir)
 
 
 def write_plot(path: Path, waypoints_m: np.ndarray, positions_m: np.ndarray, times_s: np.ndarray,
@@ -192,15 +208,17 @@ def _demo(args: argparse.Namespace) -> CommandResult:
     if args.speed <= 0 or args.speed > 1.0:
         raise InputError(f"--speed must be within (0, 1] m/s, got {args.speed}")
     show = (lambda text: None) if args.json else (lambda text: print(text, flush=True))
-    result = run_demo(args.workdir, args.png, args.speed, show)
+    result = run_demo(args.workdir, args.png, args.speed, show, args.map_png)
     summary = result.summary()
     deviation = summary["path_deviation_mm"]
     text = (f"scan done in {result.duration_s:.1f} s (planned {result.plan.duration_s:.1f} s), camera coverage "
-            f"{result.plan.coverage * 100:.1f} % of the search area; the platform strayed "
+            f"{result.plan.coverage * 100:.1f} % of the search area planned, {result.recorded_coverage * 100:.1f} % "
+            f"recorded in the site map ({result.frames_recorded} frames); the platform strayed "
             f"{summary['outside_area_mm']:.1f} mm outside it at most; path deviation from the plan (plant): "
             f"RMS {deviation['rms']:.2f} mm, p99 {deviation['p99']:.2f} mm, max {deviation['max']:.2f} mm; "
             f"final error {summary['final_error_mm']:.2f} mm"
-            + (f"; plot: {result.plot_path}" if result.plot_path else "") + f"; logs: {result.workdir}")
+            + (f"; plot: {result.plot_path}" if result.plot_path else "")
+            + (f"; site map: {result.map_plot_path}" if result.map_plot_path else "") + f"; logs: {result.workdir}")
     return CommandResult(summary, text)
 
 
@@ -208,6 +226,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``rdcr demo``."""
     demo = subparsers.add_parser("demo", help="run the whole system on the HIL: home, scan, measure, tear down")
     demo.add_argument("--png", type=Path, default=Path("rdcr-demo.png"), help="plot of planned vs actual path")
+    demo.add_argument("--map-png", dest="map_png", type=Path, default=Path("rdcr-demo-map.png"),
+                      help="the site map the scan recorded: coverage, workspace, trucks (default %(default)s)")
     demo.add_argument("--workdir", type=Path, default=None, help="where logs go (default: a new temp folder)")
     demo.add_argument("--speed", type=Quantity(limits.SPEED_MPS), default=DEFAULT_SPEED_MPS,
                       help="scan speed, m/s (default %(default)s, the field's)")

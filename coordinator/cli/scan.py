@@ -9,7 +9,8 @@ is one zone's vertices the same way, or a zone file (``coordinator.model.zones``
 GeoJSON with the site file). The plan (``coordinator.search.coverage.plan_coverage``) is printed before
 anything moves (with --json: one JSON line, then the reply's); ``--dry-run`` stops there, with no coordinator
 needed. Otherwise the command asks the coordinator where the platform is and the trucks' winch limits, plans
-from there (the approach included), prints the plan, and sends it as one path request (``fleet.send_move``).
+from there (the approach included), prints the plan, and sends it as one path request (``fleet.send_move``)
+whose capture has the coordinator record the camera's coverage in the site map as it flies.
 Exit codes: 2 bad input, 3 refused (the plan, its coverage below --min-coverage, or the coordinator), 4 no
 coordinator answered.
 """
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +26,7 @@ import numpy as np
 
 from coordinator.cli.fleet import checked, client_from_args, connection_flags, motion_flags, request_body, send_move
 from coordinator.cli.main import CommandResult, Quantity
+from coordinator.cli.sitemap import site_from_args
 from coordinator.errors import InputError, Refusal
 from coordinator.model import limits
 from coordinator.model.camera import BLUR_PX, DEFAULT_BLUR_PX, OVERLAP
@@ -85,14 +86,6 @@ def _numbers(words: list[str], what: str) -> np.ndarray:
         raise InputError(f"scan: {what}: expected at least 3 vertices X Y (an even count of numbers), got "
                          f"{len(values)} number(s)")
     return np.array(values).reshape(-1, 2)
-
-
-def _site(args: argparse.Namespace) -> Site | None:
-    """The site file of --site or RDCR_SITE when it is a file, else None."""
-    from coordinator.model.site import load_site
-
-    source = args.site or os.environ.get("RDCR_SITE", "")
-    return load_site(source) if source and (source.endswith(".toml") or Path(source).is_file()) else None
 
 
 def _area(args: argparse.Namespace, site: Site | None) -> np.ndarray:
@@ -176,7 +169,7 @@ def _scan(args: argparse.Namespace) -> CommandResult:
 
     if args.robot is None:
         raise InputError("scan: needs --robot ROBOT.toml (the cameras and the workspace come from the robot file)")
-    site = _site(args)
+    site = site_from_args(args)
     area = _area(args, site)
     no_go = _no_go(args, site)
     robot = load_robot(args.robot)
@@ -202,10 +195,17 @@ def _scan(args: argparse.Namespace) -> CommandResult:
         _check_coverage(plan, args.min_coverage)
         waypoints = np.vstack([plan.approach_m[1:-1], plan.waypoints_m]) if len(plan.approach_m) else plan.waypoints_m
         body = request_body(p.PathRequest, waypoints_m=[tuple(map(float, point)) for point in waypoints],
-                            speed_mps=plan.speed_mps, accel_mps2=args.accel)
+                            speed_mps=plan.speed_mps, accel_mps2=args.accel, capture=scan_capture(plan))
         sent = send_move(args, body, client)
     sent.payload = {"plan": plan.to_dict(), **sent.payload}
     return sent
+
+
+def scan_capture(plan: CoveragePlan) -> p.ScanCapture:
+    """The path request's capture for ``plan``: the coordinator records the camera's footprint in the site map
+    while the scan flies, a frame each time the ground has moved the footprint's shorter side less the overlap
+    (the key frames a mosaic keeps; the camera takes many more)."""
+    return p.ScanCapture(plan.camera, min(plan.footprint_m) * (1.0 - plan.overlap), plan.ground_z_m)
 
 
 def _truck_limits(status: dict[str, Any]) -> dict[str, p.WinchLimits]:
@@ -230,4 +230,4 @@ def _dry_run(plan: CoveragePlan, text: str, min_coverage: float) -> CommandResul
     return CommandResult(payload, f"{text}\ndry run: nothing sent")
 
 
-__all__ = ["format_plan", "register"]
+__all__ = ["format_plan", "register", "scan_capture"]

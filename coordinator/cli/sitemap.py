@@ -44,6 +44,7 @@ from coordinator.sitemap.store import (
     Marker,
     SiteMap,
     map_file_name,
+    seen_ground,
     utc_text,
 )
 from firmware_host.runtime.atomic_write import write_text_atomically
@@ -364,7 +365,8 @@ def _show(args: argparse.Namespace) -> CommandResult:
 
 
 def _info(args: argparse.Namespace) -> CommandResult:
-    with _open(args, site_from_args(args)) as site_map:
+    site = site_from_args(args)
+    with _open(args, site) as site_map:
         markers = site_map.markers(include_retired=True)
         records = site_map.coverage()
         tracks = site_map.tracks()
@@ -373,10 +375,13 @@ def _info(args: argparse.Namespace) -> CommandResult:
         version = site_map.schema_version
     active = [marker for marker in markers if not marker.retired]
     by_kind = {kind: sum(marker.kind == kind for marker in active) for kind in MARKER_KINDS}
-    covered_m2 = float(shapely.union_all([record.footprint for record in records]).area) if records else 0.0
+    seen = seen_ground(records)
+    covered_m2 = float(seen.area)
+    area = shapely.Polygon(site.search_area_m) if site is not None else None
+    area_fraction = float(shapely.intersection(seen, area).area / area.area) if area is not None else None
     payload = {"map": str(site_map.path), "site": site_map.site_name, "schema_version": version,
                "markers": {"active": len(active), "retired": len(markers) - len(active), "by_kind": by_kind},
-               "coverage": {"records": len(records), "covered_m2": covered_m2},
+               "coverage": {"records": len(records), "covered_m2": covered_m2, "search_area_fraction": area_fraction},
                "robots": {robot_id: len(points) for robot_id, points in tracks.items()},
                "survivor_reports": reports, "dropped": drops,
                "last_dropped": {reason: {"time_utc": when, "detail": detail}
@@ -384,7 +389,8 @@ def _info(args: argparse.Namespace) -> CommandResult:
     lines = [f"site map {site_map.path}: site {site_map.site_name}, schema version {version}",
              f"  markers: {len(active)} active ({', '.join(f'{n} {k}' for k, n in by_kind.items())}), "
              f"{len(markers) - len(active)} retired; {reports} survivor report(s)",
-             f"  coverage: {len(records)} record(s), {covered_m2:.1f} m^2 seen",
+             f"  coverage: {len(records)} record(s), {covered_m2:.1f} m^2 seen"
+             + (f", {area_fraction * 100:.1f} % of the search area" if area_fraction is not None else ""),
              "  daughter robots: " + (", ".join(f"{robot_id} ({len(points)} points)"
                                                 for robot_id, points in tracks.items()) or "none registered"),
              "  dropped: " + ", ".join(f"{drops[reason]} {reason}" for reason in DROP_REASONS)]

@@ -32,6 +32,7 @@ from coordinator.motion.path_runner import JogLeases, Move, MoveRunner
 from coordinator.motion.planner import MotionLimits, PathRefusal, plan_path
 from coordinator.service.audit import AuditLog
 from coordinator.service.config import ServiceConfig, default_state_dir
+from coordinator.service.coverage_recorder import CoverageRecorder, check_capture
 from coordinator.service.daughter import DaughterLink
 from coordinator.service.estimator import Estimator, PairReading
 from coordinator.service.fleet_link import SENDER, FleetLink
@@ -131,6 +132,8 @@ class Coordinator:
         except EpochFileError as error:
             self.site_map.close()
             raise InputError(str(error)) from None
+        self.coverage = CoverageRecorder(self.site_map, self.estimator.latest,
+                                         lambda: (move.move_id if (move := self.runner.active()) else None))
         self.preconditions = Preconditions(lambda: (self.robot, self.robot_hash), self.fleet, self.estimator,
                                            self.estop, self.runner, self.jogs, self.tether, self.config)
         self._handlers: dict[type, Callable[[Any], p.OperatorReply]] = {
@@ -162,6 +165,7 @@ class Coordinator:
         self._estimate_publisher = self.session.declare_publisher(p.estimate_key(self.site.name))
         self.estimator.start()
         self.daughters.start()
+        self.coverage.start()
         for thread in self._threads:
             thread.start()
         self._declared.append(self.session.declare_queryable(self.request_key, self._enqueue))
@@ -190,6 +194,7 @@ class Coordinator:
                 thread.join(timeout=THREAD_JOIN_LIMIT_S)
         self.estimator.close()
         self.daughters.close()
+        self.coverage.close()
         self.site_map.close()
         if self._estimate_publisher is not None:
             self._estimate_publisher.undeclare()
@@ -345,7 +350,13 @@ class Coordinator:
     def _path(self, request: p.PathRequest) -> p.OperatorReply:
         if not request.waypoints_m:
             raise InputError("path request: no waypoints")
-        return self._move(request.waypoints_m, request)
+        if request.capture is None:
+            return self._move(request.waypoints_m, request)
+        camera = check_capture(request.capture, self.robot.cameras, np.asarray(request.waypoints_m))
+        reply = self._move(request.waypoints_m, request)
+        self.coverage.begin(reply.move_id, camera, request.capture)
+        reply.data["capture"] = {"camera": camera.name, "frame_spacing_m": request.capture.frame_spacing_m}
+        return reply
 
     def _stop(self, request: p.StopRequest) -> p.OperatorReply:
         text = self.runner.pull_in(f"operator stop{': ' + request.reason if request.reason else ''}")
@@ -574,6 +585,7 @@ class Coordinator:
             "jogs": self.jogs.active(),
             "tether": self.tether.status(),
             "daughters": self.daughters.status(),
+            "coverage": self.coverage.status(),
             "estimate": None if state is None else {**state.as_dict(), "age_s": now - state.time_s},
             "estimate_error": self.estimator.error,
             "faults": faults,

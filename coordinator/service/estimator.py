@@ -28,12 +28,12 @@ from coordinator.model.catenary import cable_states, position_from_drum_lengths_
 from coordinator.model.kinematics import DEFAULT_FK_TOLERANCE_M, forward_kinematics, jacobian
 from coordinator.model.robot import Robot
 from coordinator.model.statics import cable_tensions
+from coordinator.service.periodic import PeriodicThread
 from firmware_host.wire import Estimate
 
 log = logging.getLogger(__name__)
 
 DEFAULT_PUBLISH_PERIOD_S = 0.04
-THREAD_JOIN_LIMIT_S = 2.0  # close() waits this long for the fusion thread to end
 
 
 @dataclass(frozen=True)
@@ -159,8 +159,7 @@ class Estimator:
         self._latest: FusedState | None = None
         self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque()  # (time_s, position_m)
         self.error = "no telemetry yet"
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="estimator", daemon=True)
+        self._thread = PeriodicThread("estimator", self.config.publish_period_s, self._cycle, log, "estimator cycle")
 
     def start(self) -> None:
         """Start the fusion thread."""
@@ -168,9 +167,7 @@ class Estimator:
 
     def close(self) -> None:
         """Stop the fusion thread."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=THREAD_JOIN_LIMIT_S)
+        self._thread.close()
 
     def latest(self) -> FusedState | None:
         """The last good fused state, or None."""
@@ -209,11 +206,7 @@ class Estimator:
         near = [state for state in (before, after) if state is not None and abs(state[0] - time_s) <= tolerance_s]
         return min(near, key=lambda state: abs(state[0] - time_s))[1].copy() if near else None
 
-    def _run(self) -> None:
-        while not self._stop.wait(self.config.publish_period_s):
-            try:
-                state = self.update()
-                if state is not None:
-                    self._publish(estimate_message(state, self.robot_hash))
-            except Exception:  # a failure here must not end the estimator
-                log.exception("estimator cycle failed")
+    def _cycle(self) -> None:
+        state = self.update()
+        if state is not None:
+            self._publish(estimate_message(state, self.robot_hash))

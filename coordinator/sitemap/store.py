@@ -197,6 +197,11 @@ class CoverageRecord:
     time_s: float  # UNIX
 
 
+def seen_ground(records: Sequence[CoverageRecord]) -> shapely.Geometry:
+    """The ground the records' footprints cover together (an empty geometry for none)."""
+    return shapely.union_all([record.footprint for record in records])
+
+
 @dataclass(frozen=True)
 class TrackPoint:
     """One position report of a daughter robot (site frame)."""

@@ -91,6 +91,7 @@ from firmware_host.wire.messages import Positive as Positive
 from firmware_host.wire.messages import Presence as Presence
 from firmware_host.wire.messages import Reset as Reset
 from firmware_host.wire.messages import ResetRequest as ResetRequest
+from firmware_host.wire.messages import ScanCapture as ScanCapture
 from firmware_host.wire.messages import SetModel as SetModel
 from firmware_host.wire.messages import StatusRequest as StatusRequest
 from firmware_host.wire.messages import Stop as Stop

@@ -15,8 +15,9 @@ import msgspec
 
 from firmware_host.wire.key_expressions import NAME
 
-# 4: DaughterReport; 3: epochs only grow per sender (a lower one is refused); 2: WinchTelemetry.mode
-PROTOCOL_VERSION = 4
+# 5: PathRequest.capture (a scan's camera frames recorded in the site map); 4: DaughterReport; 3: epochs only
+# grow per sender (a lower one is refused); 2: WinchTelemetry.mode
+PROTOCOL_VERSION = 5
 # ``WinchTelemetry.mode`` of a winch that follows trajectories and jogs (the truck executor's ``Mode.RUNNING``);
 # any other mode (off, enabling, releasing brake, homing, ...) is a winch that is not running.
 RUNNING_MODE = "running"
@@ -342,8 +343,17 @@ class MoveRequest(_Body, tag="move"):
     jerk_mps3: NonNegative = 0.0
 
 
+class ScanCapture(_Finite):
+    """A scan's camera frames: the coordinator records the footprint of the robot file's ``camera`` on flat
+    ground at ``ground_z_m`` in the site map every ``frame_spacing_m`` of travel while the path runs."""
+
+    camera: Name
+    frame_spacing_m: Annotated[float, msgspec.Meta(gt=0, le=1000)]
+    ground_z_m: float = 0.0
+
+
 class PathRequest(_Body, tag="path"):
-    """Move through waypoints_m in order (each a straight segment)."""
+    """Move through waypoints_m in order (each a straight segment); ``capture``: record the camera's coverage."""
 
     signed: ClassVar[bool] = True
 
@@ -351,6 +361,7 @@ class PathRequest(_Body, tag="path"):
     speed_mps: NonNegative = 0.0
     accel_mps2: NonNegative = 0.0
     jerk_mps3: NonNegative = 0.0
+    capture: ScanCapture | None = None
 
 
 class StopRequest(_Body, tag="stop_request"):
