@@ -3,6 +3,7 @@ independent model (a chain of elastic links at rest, by energy minimisation), an
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -15,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from coordinator.calibration.ground import calibrate_ground
 from coordinator.calibration.measurements import GroundPoint, Measurements
 from coordinator.cli.main import run
+from coordinator.errors import InputError
 from coordinator.model.catenary import CableState, cable_states, drum_lengths_m, position_from_drum_lengths_m
 from coordinator.model.kinematics import inverse_kinematics
 from coordinator.model.robot import Robot, parse_robot, save_robot
@@ -195,6 +197,63 @@ def test_ground_calibration_takes_the_drum_readings_of_a_sagging_rope_to_their_c
     ideal = parse_robot(example_data("paper-triangle"), "ideal")
     as_chords_m = calibrate_ground(ideal, measurements).robot.virtual_pulleys_m - true_robot.virtual_pulleys_m
     assert np.max(np.abs(as_chords_m)) > 5e-3
+
+
+def _rope_points(true_robot: Robot, seed: int) -> Measurements:
+    """Drum readings (0.1 mm noise) and surveys (1 mm noise) of the true site at 19 marks across the workspace,
+    at three heights at its centre and one or two elsewhere."""
+    rng = np.random.default_rng(seed)
+    points = []
+    marks = [(0.0, 0.0, z) for z in (1.0, 3.0, 6.0)] + [
+        (x, y, z) for number, (x, y) in enumerate([(6, 0), (-6, 0), (0, 6), (0, -6), (4, 4), (-4, -4), (4, -4),
+                                                   (-4, 4)]) for z in ((1.0, 6.0) if number % 2 else (3.0,))]
+    for k, mark in enumerate(np.array(marks, dtype=float)):
+        lengths = drum_lengths_m(true_robot, mark)[0] + rng.normal(0.0, 1e-4, true_robot.pair_count)
+        points.append(GroundPoint(f"g{k + 1}", dict(zip(true_robot.keys, lengths.tolist(), strict=True)), 1e-4,
+                                  mark + rng.normal(0.0, 1e-3, 3), np.full(3, 1e-3)))
+    return Measurements(tuple(points), true_robot.name)
+
+
+def test_ground_calibration_fits_a_steel_ropes_linear_mass_within_its_sigma() -> None:
+    """A steel rope 5 % heavier and 10 % softer than its datasheet: its sag shows its weight, which the fit finds
+    to within a percent (and three reported sigmas); its stretch these readings determine to +-10 % only, so its
+    stiffness is kept at the file's, with a warning. The calibrated file carries the fitted mass."""
+    robot = _robot()
+    assert robot.cable is not None
+    true_rope = robot.cable.scaled(stiffness=0.9, linear_mass=1.05)
+    measurements = _rope_points(dataclasses.replace(robot, cable=true_rope), seed=3)
+    result = calibrate_ground(robot, measurements, fit_rope=True)
+    assert result.rope_fit is not None and result.robot.cable is not None
+    mass_kgpm, mass_sigma_kgpm = result.rope_fit["linear mass"]
+    assert abs(mass_kgpm - true_rope.linear_mass_kg_per_m) < 3.0 * mass_sigma_kgpm
+    assert mass_sigma_kgpm < 0.01 * true_rope.linear_mass_kg_per_m
+    assert result.rope_unseen == ("axial stiffness",)
+    assert any("do not show the rope's axial stiffness" in warning for warning in result.warnings)
+    assert (result.robot.cable.axial_stiffness_n, result.robot.cable.linear_mass_kg_per_m) \
+        == (robot.cable.axial_stiffness_n, mass_kgpm)
+    # Without the fit the same readings put the pole tops further from the truth.
+    fitted_error_m = np.abs(result.robot.virtual_pulleys_m - robot.virtual_pulleys_m).max()
+    nominal_error_m = np.abs(calibrate_ground(robot, measurements).robot.virtual_pulleys_m
+                             - robot.virtual_pulleys_m).max()
+    assert fitted_error_m < nominal_error_m
+
+
+def test_fitting_the_rope_needs_a_rope_and_fits_only_what_the_readings_show() -> None:
+    ideal = parse_robot(example_data("paper-triangle"), "ideal")
+    robot = _robot("dyneema-sk78-4.8mm")
+    assert robot.cable is not None
+    true_rope = robot.cable.scaled(stiffness=1.1, linear_mass=0.95)
+    measurements = _rope_points(dataclasses.replace(robot, cable=true_rope), seed=4)
+    with pytest.raises(InputError, match=r"fitting the rope needs the robot file's \[cable\]"):
+        calibrate_ground(ideal, measurements, fit_rope=True)
+    # Dyneema barely sags: its linear mass is not in these readings. The fit says so and keeps the file's, rather
+    # than guessing; its stiffness it fits.
+    result = calibrate_ground(robot, measurements, fit_rope=True)
+    assert result.rope_unseen == ("linear mass",) and list(result.rope_fit) == ["axial stiffness"]
+    assert any("do not show the rope's linear mass" in warning for warning in result.warnings)
+    assert result.robot.cable.linear_mass_kg_per_m == robot.cable.linear_mass_kg_per_m
+    stiffness_n, sigma_n = result.rope_fit["axial stiffness"]
+    assert abs(stiffness_n - true_rope.axial_stiffness_n) < 3.0 * sigma_n
 
 
 def test_a_target_where_a_cable_would_pull_beyond_the_ropes_working_load_is_refused() -> None:

@@ -32,10 +32,11 @@ from scipy.optimize import least_squares
 from scipy.stats import chi2
 
 from coordinator.calibration.measurements import GroundPoint, Measurements
-from coordinator.errors import Refusal
+from coordinator.errors import InputError, Refusal
 from coordinator.model.catenary import drum_lengths_m, position_from_drum_lengths_m
 from coordinator.model.kinematics import inverse_kinematics, trilaterate
 from coordinator.model.robot import Pair, Robot
+from coordinator.model.rope import Rope
 
 # False-alarm probability of the per-point outlier test (before the Bonferroni split over points).
 OUTLIER_FALSE_ALARM = 1e-3
@@ -51,6 +52,15 @@ MAX_CONDITION = 1e12
 # less than this (a pair that sags a lot near the edge makes the correction sensitive to the geometry).
 _CABLE_MODEL_PASSES = 8
 _CABLE_MODEL_CONVERGED_M = 1e-5
+_STIFFNESS_CONVERGED = 1e-4  # ... and the fitted EA changes by less than this fraction
+# The rope properties a calibration may fit (``fit_rope``): each as a relative change of the robot file's, its
+# drum-length sensitivity by a finite difference of _ROPE_STEP. One the readings determine worse than
+# _MAX_ROPE_SIGMA (relative, 1 sigma) is kept at the robot file's (a warning says so); a fit changing one by more
+# than _MAX_ROPE_CHANGE is refused.
+ROPE_FITS = ("axial stiffness", "linear mass")
+_ROPE_STEP = 0.01
+_MAX_ROPE_SIGMA = 0.1
+_MAX_ROPE_CHANGE = 0.5
 
 
 class CalibrationRefusal(Refusal):
@@ -88,10 +98,13 @@ def pole_top_prior(pair: Pair) -> PoleTopPrior | None:
 
 
 class GroundProblem:
-    """The whitened least-squares problem; parameters ``theta = [V (n*3), G (m*3), offsets (n, optional)]``.
+    """The whitened least-squares problem; parameters ``theta = [V (n*3), G (m*3), offsets (n, optional),
+    rope changes (k, optional)]``.
 
     With ``fit_length_offsets`` every pair's readings carry one unknown constant offset (an encoder
-    initialised at a wrong length): read = true free length + offset.
+    initialised at a wrong length): read = true free length + offset. With ``rope_sensitivity_m`` (m, n, k: how
+    each reading's drum length changes per relative change of each of k rope properties, by the cable model)
+    those changes are fitted too: read = chord + sum_j change_j x sensitivity_j (0: the model's rope is right).
     """
 
     def __init__(
@@ -100,9 +113,15 @@ class GroundProblem:
         points: list[GroundPoint],
         priors: list[PoleTopPrior | None],
         fit_length_offsets: bool = False,
+        rope_sensitivity_m: np.ndarray | None = None,
+        rope_names: tuple[str, ...] = (),
     ) -> None:
         self.robot = robot
         self.fit_length_offsets = fit_length_offsets
+        self.rope_sensitivity_m = (np.zeros((len(points), robot.pair_count, 0)) if rope_sensitivity_m is None
+                                   else np.asarray(rope_sensitivity_m, dtype=float))
+        self.rope_count = self.rope_sensitivity_m.shape[2]
+        self.rope_names = rope_names  # the ROPE_FITS of the sensitivity's columns
         self.points = points
         self.n, self.m = robot.pair_count, len(points)
         self.pole_offset_m = robot.attachments_m.mean(axis=1)  # pole top = V + offset
@@ -119,7 +138,8 @@ class GroundProblem:
             if math.isfinite(prior.sigma_m[axis])
         ]
         self.prior_rows = rows
-        self.parameter_count = 3 * (self.n + self.m) + (self.n if fit_length_offsets else 0)
+        self.offset_count = self.n if fit_length_offsets else 0
+        self.parameter_count = 3 * (self.n + self.m) + self.offset_count + self.rope_count
         self.length_rows = self.n * self.m
         self.row_count = self.length_rows + 3 * len(self.surveyed) + len(rows)
 
@@ -130,12 +150,23 @@ class GroundProblem:
 
     def length_offsets_m(self, theta: np.ndarray) -> np.ndarray:
         """(n,) fitted length offsets (zeros when not fitted)."""
-        return theta[3 * (self.n + self.m) :] if self.fit_length_offsets else np.zeros(self.n)
+        start = 3 * (self.n + self.m)
+        return theta[start : start + self.n] if self.fit_length_offsets else np.zeros(self.n)
+
+    def rope_changes(self, theta: np.ndarray) -> np.ndarray:
+        """(k,) the fitted relative changes of the rope's properties (empty when not fitted)."""
+        return theta[self.parameter_count - self.rope_count :]
+
+    def model_lengths_m(self, theta: np.ndarray) -> np.ndarray:
+        """(m, n) the readings the parameters predict."""
+        virtual, ground = self.unpack(theta)
+        distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2) + self.length_offsets_m(theta)
+        return distance + self.rope_sensitivity_m @ self.rope_changes(theta)
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
         """Whitened residuals: lengths (point-major), surveys, priors."""
         virtual, ground = self.unpack(theta)
-        distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2) + self.length_offsets_m(theta)
+        distance = self.model_lengths_m(theta)
         parts = [((distance - self.lengths_m) / self.length_sigma_m[:, None]).ravel()]
         parts.append(((ground[self.surveyed] - self.survey_m) / self.survey_sigma_m).ravel())
         parts.append(np.array([(virtual[i, axis] - mean) / sigma for i, axis, mean, sigma in self.prior_rows]))
@@ -154,6 +185,9 @@ class GroundProblem:
                 jac[row, 3 * (self.n + k) : 3 * (self.n + k) + 3] = -units[k, i]
                 if self.fit_length_offsets:
                     jac[row, 3 * (self.n + self.m) + i] = 1.0 / self.length_sigma_m[k]
+                if self.rope_count:
+                    jac[row, self.parameter_count - self.rope_count :] = (self.rope_sensitivity_m[k, i]
+                                                                         / self.length_sigma_m[k])
         for s, k in enumerate(self.surveyed):
             for axis in range(3):
                 jac[self.length_rows + 3 * s + axis, 3 * (self.n + k) + axis] = 1.0 / self.survey_sigma_m[s, axis]
@@ -176,10 +210,12 @@ class GroundProblem:
         return np.array([base + r for r, row in enumerate(self.prior_rows) if row[0] == pair_index])
 
     def theta(self, virtual_m: np.ndarray, ground_m: np.ndarray, offsets_m: np.ndarray | None = None) -> np.ndarray:
-        """The parameter vector of virtual pulleys (n, 3), ground points (m, 3) and length offsets (n,)."""
+        """The parameter vector of virtual pulleys (n, 3), ground points (m, 3) and length offsets (n,) (the
+        rope's changes, when fitted, start at 0)."""
         parts = [np.asarray(virtual_m, dtype=float).ravel(), np.asarray(ground_m, dtype=float).ravel()]
         if self.fit_length_offsets:
             parts.append(np.zeros(self.n) if offsets_m is None else np.asarray(offsets_m, dtype=float))
+        parts.append(np.zeros(self.rope_count))
         return np.concatenate(parts)
 
     def information(self, theta: np.ndarray) -> np.ndarray:
@@ -206,9 +242,12 @@ def _checked_inverse(information: np.ndarray, problem: GroundProblem) -> np.ndar
         weakest = eigenvectors[:, 0] ** 2
         names = problem.robot.keys + [point.name for point in problem.points]
         share = [weakest[3 * j : 3 * j + 3].sum() for j in range(problem.n + problem.m)]
+        start = 3 * (problem.n + problem.m)
         if problem.fit_length_offsets:
             names += [f"{key} length offset" for key in problem.robot.keys]
-            share += weakest[3 * (problem.n + problem.m) :].tolist()
+            share += weakest[start : start + problem.n].tolist()
+        names += [f"the rope's {name} (spread the points' heights and tensions)" for name in problem.rope_names]
+        share += weakest[problem.parameter_count - problem.rope_count :].tolist()
         involved = [names[j] for j in np.argsort(share)[::-1] if share[j] > 0.1]
         raise CalibrationRefusal(
             f"the data do not determine every pole top (undetermined: {', '.join(involved)}): give at least 3 "
@@ -274,6 +313,9 @@ class GroundCalibration:
     warnings: tuple[str, ...] = field(default=())
     length_offsets_m: dict[str, float] | None = None  # fitted per pair (read minus true), if asked for
     length_offset_sigma_m: dict[str, float] | None = None  # reported 1 sigma
+    # With ``fit_rope``: the fitted rope properties (ROPE_FITS: the robot's cable has them) and their 1 sigma.
+    rope_fit: dict[str, tuple[float, float]] | None = None  # name -> (value, sigma): EA in N, linear mass in kg/m
+    rope_unseen: tuple[str, ...] = ()  # the ROPE_FITS the readings do not determine (kept at the robot file's)
 
     @property
     def variance_factor(self) -> float:
@@ -409,46 +451,89 @@ def _prior_warnings(
     return warnings
 
 
+def _positions_m(robot: Robot, points: list[GroundPoint]) -> list[np.ndarray]:
+    """Each point's position: surveyed, else where ``robot``'s cable model puts its readings."""
+    return [point.position_m if point.surveyed
+            else position_from_drum_lengths_m(robot, np.array([point.lengths_m[key] for key in robot.keys]))[0]
+            for point in points]
+
+
 def chord_readings(robot: Robot, points: list[GroundPoint]) -> list[GroundPoint]:
     """The points with each drum (unstrained) reading taken to its chord by ``robot``'s cable model, at the
     surveyed position (an unsurveyed one: where the readings put it); unchanged for ideal cables."""
     if robot.cable is None:
         return points
     corrected = []
-    for point in points:
-        readings = np.array([point.lengths_m[key] for key in robot.keys])
-        position = point.position_m if point.surveyed else position_from_drum_lengths_m(robot, readings)[0]
+    for point, position in zip(points, _positions_m(robot, points), strict=True):
         correction = drum_lengths_m(robot, position)[0] - inverse_kinematics(robot, position)[0]
-        lengths = {key: float(readings[i] - correction[i]) for i, key in enumerate(robot.keys)}
+        lengths = {key: float(point.lengths_m[key] - correction[i]) for i, key in enumerate(robot.keys)}
         corrected.append(dataclasses.replace(point, lengths_m=lengths))
     return corrected
 
 
+def _scaled_rope(rope: Rope, changes: dict[str, float]) -> Rope:
+    """``rope`` with each named ROPE_FITS property times 1 + its change."""
+    return rope.scaled(*(1.0 + changes.get(name, 0.0) for name in ROPE_FITS))
+
+
+def rope_sensitivity_m(robot: Robot, points: list[GroundPoint], names: tuple[str, ...] = ROPE_FITS) -> np.ndarray:
+    """(m, n, k) how each point's drum lengths change per relative change of each named ROPE_FITS property of
+    ``robot``'s rope (a forward difference of ``_ROPE_STEP``)."""
+    assert robot.cable is not None
+    positions = np.array(_positions_m(robot, points))
+    base = drum_lengths_m(robot, positions)
+    columns = [(drum_lengths_m(dataclasses.replace(robot, cable=_scaled_rope(robot.cable, {name: _ROPE_STEP})),
+                               positions) - base) / _ROPE_STEP for name in names]
+    return np.stack(columns, axis=2)
+
+
 def calibrate_ground(
-    robot: Robot, measurements: Measurements, *, use_priors: bool = True, fit_length_offsets: bool = False
+    robot: Robot, measurements: Measurements, *, use_priors: bool = True, fit_length_offsets: bool = False,
+    fit_rope: bool = False,
 ) -> GroundCalibration:
     """Calibrate every pole top from the lengths read at ground points (and the pole priors).
 
     ``fit_length_offsets`` also fits one constant offset per pair's readings (needs redundancy: priors,
-    or 4 pairs with unsurveyed poses).
+    or 4 pairs with unsurveyed poses). ``fit_rope`` also fits the rope's axial stiffness EA and linear mass (one
+    rope for every cable: the robot file's ``[cable]``), from how the readings' stretch and sag vary with the
+    points' tensions and spans: points at several heights and across the workspace determine them.
 
     Raises InputError for measurements that do not fit the robot, CalibrationRefusal when the data
-    cannot determine the pole tops. The returned robot has the calibrated pulleys (input untouched).
+    cannot determine the pole tops. The returned robot has the calibrated pulleys (and rope) (input untouched).
     """
     measurements.check_robot(robot)
+    if fit_rope and robot.cable is None:
+        raise InputError(f"{robot.source}: fitting the rope needs the robot file's [cable] (a rope)")
     points = list(measurements.points)
-    result = _calibrate_chords(robot, measurements, chord_readings(robot, points), use_priors, fit_length_offsets)
-    for _ in range(_CABLE_MODEL_PASSES if robot.cable is not None else 0):
-        previous = result.robot.virtual_pulleys_m
-        result = _calibrate_chords(robot, measurements, chord_readings(result.robot, points), use_priors,
-                                   fit_length_offsets)
-        if np.max(np.abs(result.robot.virtual_pulleys_m - previous)) < _CABLE_MODEL_CONVERGED_M:
+    model = robot  # the pulleys and rope the readings are corrected with
+    result = None
+    fitted = ROPE_FITS if fit_rope else ()
+    unseen_warnings: list[str] = []
+    for _ in range(1 + (_CABLE_MODEL_PASSES if robot.cable is not None else 0)):
+        sensitivity = rope_sensitivity_m(model, points, fitted) if fitted else None
+        result = _calibrate_chords(robot, measurements, chord_readings(model, points), use_priors, fit_length_offsets,
+                                   model.cable, sensitivity, fitted)
+        if result.rope_unseen:  # fit again without what the readings do not show, from where this pass began
+            fitted = tuple(name for name in fitted if name not in result.rope_unseen)
+            unseen_warnings += [w for w in result.warnings if "do not show the rope's" in w]
+            continue
+        moved_m = float(np.max(np.abs(result.robot.virtual_pulleys_m - model.virtual_pulleys_m)))
+        rope_changed = (0.0 if result.robot.cable is None or model.cable is None else
+                        abs(result.robot.cable.axial_stiffness_n / model.cable.axial_stiffness_n - 1.0)
+                        + abs(result.robot.cable.linear_mass_kg_per_m / model.cable.linear_mass_kg_per_m - 1.0))
+        model = result.robot
+        if moved_m < _CABLE_MODEL_CONVERGED_M and rope_changed < _STIFFNESS_CONVERGED:
             break
+    assert result is not None
+    if fit_rope and fitted != ROPE_FITS:
+        result = dataclasses.replace(result, rope_unseen=tuple(name for name in ROPE_FITS if name not in fitted),
+                                     warnings=(*result.warnings, *unseen_warnings))
     return result
 
 
 def _calibrate_chords(robot: Robot, measurements: Measurements, points: list[GroundPoint], use_priors: bool,
-                      fit_length_offsets: bool) -> GroundCalibration:
+                      fit_length_offsets: bool, rope: Rope | None = None,
+                      sensitivity_m: np.ndarray | None = None, rope_names: tuple[str, ...] = ()) -> GroundCalibration:
     warnings: list[str] = []
     unsurveyed = [p.name for p in points if not p.surveyed]
     if unsurveyed and robot.pair_count == 3:
@@ -479,9 +564,10 @@ def _calibrate_chords(robot: Robot, measurements: Measurements, points: list[Gro
             if not has_priors:
                 raise CalibrationRefusal(f"{measurements.source}: {message}: pole tops cannot be located")
             warnings.append(message)
-    problem = GroundProblem(robot, points, priors, fit_length_offsets)
+    problem = GroundProblem(robot, points, priors, fit_length_offsets, sensitivity_m, rope_names)
     dof = problem.row_count - problem.parameter_count
-    if len(surveyed_positions) == 3 and not has_priors and not unsurveyed and not fit_length_offsets:
+    if len(surveyed_positions) == 3 and not has_priors and not unsurveyed and not fit_length_offsets \
+            and sensitivity_m is None:
         method = "three-sphere"
         theta = problem.theta(_three_sphere(problem, (0, 1, 2)), problem.survey_m)
     else:
@@ -516,7 +602,7 @@ def _calibrate_chords(robot: Robot, measurements: Measurements, points: list[Gro
     all_tests = _deletion_tests(problem, theta, point_blocks + prior_blocks, dof)
     tests = all_tests[: problem.m]
     offsets = problem.length_offsets_m(theta)
-    distance = np.linalg.norm(virtual[None, :, :] - ground[:, None, :], axis=2) + offsets
+    distance = problem.model_lengths_m(theta)
     point_results = []
     survey_index = {int(k): s for s, k in enumerate(problem.surveyed)}
     for k, point in enumerate(points):
@@ -534,10 +620,51 @@ def _calibrate_chords(robot: Robot, measurements: Measurements, points: list[Gro
     offset_values = offset_sigmas = None
     if fit_length_offsets:
         start = 3 * (problem.n + problem.m)
-        sigma = np.sqrt(np.diag(covariance)[start:] * inflation)
+        sigma = np.sqrt(np.diag(covariance)[start : start + problem.n] * inflation)
         offset_values = {key: float(v) for key, v in zip(robot.keys, offsets, strict=True)}
         offset_sigmas = {key: float(v) for key, v in zip(robot.keys, sigma, strict=True)}
+    calibrated = robot.with_pulleys(pulleys)
+    rope_fit, unseen = _fitted_rope(problem, theta, covariance, inflation, rope, warnings)
+    if rope_fit is not None:
+        assert rope is not None
+        calibrated = dataclasses.replace(calibrated, cable=rope.scaled(
+            *(rope_fit[name][0] / _rope_value(rope, name) if name in rope_fit else 1.0 for name in ROPE_FITS)))
     return GroundCalibration(
-        method, robot.with_pulleys(pulleys), poles, tuple(point_results), chi_square, dof, tuple(warnings),
-        offset_values, offset_sigmas,
+        method, calibrated, poles, tuple(point_results), chi_square, dof, tuple(warnings),
+        offset_values, offset_sigmas, rope_fit, unseen,
     )
+
+
+def _rope_value(rope: Rope, name: str) -> float:
+    """A ROPE_FITS property of ``rope`` in its unit (N, kg/m)."""
+    return rope.axial_stiffness_n if name == "axial stiffness" else rope.linear_mass_kg_per_m
+
+
+RopeFit = dict[str, tuple[float, float]]  # a ROPE_FITS name -> (value, 1 sigma): EA in N, linear mass in kg/m
+
+
+def _fitted_rope(problem: GroundProblem, theta: np.ndarray, covariance: np.ndarray, inflation: float,
+                 rope: Rope | None, warnings: list[str]) -> tuple[RopeFit | None, tuple[str, ...]]:
+    """The fitted rope properties {name: (value, sigma)} (None when none is fitted) and the ones the readings
+    determine too poorly to fit (a warning each); CalibrationRefusal for a fit beyond any rope's."""
+    if not problem.rope_count:
+        return None, ()
+    assert rope is not None
+    changes = problem.rope_changes(theta)
+    sigmas = np.sqrt(np.diag(covariance)[problem.parameter_count - problem.rope_count :] * inflation)
+    unseen = tuple(name for name, sigma in zip(problem.rope_names, sigmas, strict=True) if sigma > _MAX_ROPE_SIGMA)
+    for name, sigma in zip(problem.rope_names, sigmas, strict=True):
+        if name in unseen:
+            warnings.append(f"the readings do not show the rope's {name} (it would be fitted to +-{sigma * 100:.0f} "
+                            "%): kept at the robot file's")
+    fit = {}
+    for name, change, sigma in zip(problem.rope_names, changes, sigmas, strict=True):
+        if name in unseen:
+            continue
+        if abs(change) > _MAX_ROPE_CHANGE:
+            raise CalibrationRefusal(
+                f"the fitted rope {name} is {change * 100:+.0f} % off the robot file's: the readings do not show the "
+                "rope's stretch and sag (spread the points' heights and tensions), or they are wrong")
+        nominal = _rope_value(rope, name)
+        fit[name] = (nominal * (1.0 + float(change)), float(sigma) * nominal)
+    return fit, unseen

@@ -50,11 +50,13 @@ def calibrate_from_ground(
     drop: list[str] | None = None,
     candidates_m: np.ndarray | None = None,
     fit_length_offsets: bool = False,
+    fit_rope: bool = False,
 ) -> GroundCalibration:
     """Ground-point calibration, dropping the named points, with a warning when the points are badly placed."""
     if drop:
         measurements = measurements.without(drop)
-    result = calibrate_ground(robot, measurements, use_priors=use_priors, fit_length_offsets=fit_length_offsets)
+    result = calibrate_ground(robot, measurements, use_priors=use_priors, fit_length_offsets=fit_length_offsets,
+                              fit_rope=fit_rope)
     surveyed = np.array([p.fitted_position_m for p in result.points if p.surveyed])
     if len(surveyed) < 3:
         return result
@@ -166,6 +168,8 @@ def ground_report(result: GroundCalibration) -> dict[str, Any]:
             key: {"offset": round(value * 1e3, 3), "sigma": round(result.length_offset_sigma_m[key] * 1e3, 3)}
             for key, value in result.length_offsets_m.items()
         },
+        "rope": None if result.rope_fit is None else {
+            name: {"value": value, "sigma": sigma} for name, (value, sigma) in result.rope_fit.items()},
         "outliers": result.outliers,
         "warnings": list(result.warnings),
     }
@@ -196,6 +200,11 @@ def ground_report_text(result: GroundCalibration) -> str:
             for key, value in result.length_offsets_m.items()
         )
         lines.append(f"  length offsets (read minus true, mm): {offsets}")
+    if result.rope_fit is not None:
+        units = {"axial stiffness": "N", "linear mass": "kg/m"}
+        fitted = ", ".join(f"{name} {value:.4g} +- {sigma:.2g} {units[name]}"
+                           for name, (value, sigma) in result.rope_fit.items())
+        lines.append(f"  rope: {fitted or 'nothing fitted'} (the calibrated file's [cable])")
     lines.append("  points: length residuals (mm), survey adjustment (mm), deletion test")
     for point in result.points:
         residuals = " ".join(f"{v * 1e3:+6.2f}" for v in point.length_residual_m.values())

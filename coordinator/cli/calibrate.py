@@ -68,7 +68,7 @@ def _ground(args: argparse.Namespace) -> CommandResult:
     measurements = load_measurements(args.measurements)
     output, json_path, text_path = _check_output(args.output, args.robot, args.measurements)
     result = calibrate_from_ground(robot, measurements, use_priors=not args.no_priors, drop=args.drop or [],
-                                   fit_length_offsets=args.fit_length_offsets)
+                                   fit_length_offsets=args.fit_length_offsets, fit_rope=args.fit_rope)
     payload = ground_report(result)
     text = ground_report_text(result)
     if result.outliers and not args.accept_outliers:
@@ -266,6 +266,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ground.add_argument("--accept-outliers", action="store_true", help="write even if a point fails the test")
     ground.add_argument("--fit-length-offsets", action="store_true",
                         help="also fit a constant offset per pair's readings (encoder initialisation error)")
+    ground.add_argument("--fit-rope", action="store_true",
+                        help="also fit the rope's axial stiffness and linear mass (robot file with a [cable]; points "
+                             "at several heights across the workspace)")
     ground.set_defaults(handler=_ground)
 
     gps = commands.add_parser("gps", help="pole tops from GNSS receivers: one on a port, or every truck's (--fleet)")
