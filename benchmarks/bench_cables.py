@@ -11,6 +11,10 @@ corners of EA +-10 %, mass +-5 %). At rest the plant relaxes to its static equil
 is stepped at 1 kHz with the planned lengths and its P is compared with the planned path sample by sample
 (RMS, after the first 0.2 s). Goals with compensation: under 2 mm at rest and under 3 mm RMS along the
 move at every pose and mismatch. Not a ratio: these are the product's accuracy goals.
+
+``--sensitivity``: instead, the rest error at each pose with the compensator's rope off the true one by one
+property only (EA +-2 % and +-10 %, linear mass +-1 % and +-5 %): how well each must be known (by ground
+calibration, ``rdcr calibrate ground --fit-rope``, or measured) for the goal.
 """
 
 from __future__ import annotations
@@ -123,6 +127,27 @@ def run_case(robot: Robot, rope: str, pose: str, position: np.ndarray, stiffness
                 _move_rms_m(robot, true_rope, start, end, True), _move_rms_m(robot, true_rope, start, end, False))
 
 
+SENSITIVITY_FACTORS = [(0.98, 1.0), (1.02, 1.0), (0.9, 1.0), (1.1, 1.0), (1.0, 0.99), (1.0, 1.01), (1.0, 0.95),
+                       (1.0, 1.05)]
+
+
+def sensitivity(ropes: list[str], height_m: float) -> None:
+    """Print and record the rest error per pose with the true rope off by one property at a time."""
+    rows = []
+    for rope in ropes:
+        robot = _robot(rope)
+        assert robot.cable is not None
+        for pose, position in _edge_poses(robot, height_m).items():
+            lengths = drum_lengths_m(robot, position)[0]
+            errors = {f"EA x{ea:g} mu x{mu:g}": _at_rest_m(robot, robot.cable.scaled(ea, mu), position, lengths)
+                      for ea, mu in SENSITIVITY_FACTORS}
+            rows.append({"rope": rope, "pose": pose, "rest_error_m": errors})
+            print(f"{rope:20s} {pose:24s} " + "  ".join(f"{name} {value * 1e3:5.2f}" for name, value in errors.items())
+                  + " (mm)", flush=True)
+    path = write_results("cables-sensitivity", [], extra={"height_m": height_m, "cases": rows})
+    print(f"wrote {path}")
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run every case, print the table, write the JSON record."""
     parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_cables", description=__doc__.split("\n")[0])
@@ -130,7 +155,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--mismatch", nargs=2, type=float, action="append", metavar=("EA", "MU"),
                         help="true rope's EA and linear mass as factors of the nominal (repeatable)")
     parser.add_argument("--height", type=float, default=5.0, help="the poses' height, m (default 5)")
+    parser.add_argument("--sensitivity", action="store_true", help="the rest error per rope property off instead")
     args = parser.parse_args(argv)
+    if args.sensitivity:
+        sensitivity(args.ropes, args.height)
+        return
     mismatches = args.mismatch or list(itertools.product((0.9, 1.1), (0.95, 1.05)))
     cases = []
     for rope in args.ropes:
