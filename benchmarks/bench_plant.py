@@ -3,7 +3,8 @@
     python -m benchmarks.bench_plant [--repeats 5] [--steps 1000] [--seconds 10] [--fleet-seconds 30] [--no-fleet]
 
 - step: ``DynamicPlant.step`` (10 segments per cable, the drums moving) for the paper's triangle (3 pairs, 6
-  cables) and the four-pair square (8 cables, given the shipped steel rope), each against the 1 kHz real-time
+  cables) and the four-pair square (8 cables), both given the shipped steel rope (their files' cables are
+  ideal), each against the 1 kHz real-time
   budget (goal: the step alone within half a core, 2x) and, for its cost over the old plant, against the
   quasi-static plant's ``settle`` at the same pose (interleaved, best of ``--repeats``); and the 8-cable step
   at 6 and 16 segments (the cost of the segment count);
@@ -37,7 +38,7 @@ from benchmarks.bench_fleet import process_cpu_s
 from benchmarks.common import Row, format_table, interleaved_best_s, write_results
 from coordinator.client import CoordinatorClient
 from coordinator.model.kinematics import inverse_kinematics
-from coordinator.model.robot import Robot, load_robot, parse_robot, robot_to_dict
+from coordinator.model.robot import Robot, load_robot, parse_robot, robot_to_dict, save_robot
 from coordinator.model.rope import Rope
 from firmware_host import wire as p
 from firmware_host.config import TruckConfig, load_truck_config
@@ -51,17 +52,22 @@ from hil.site_world import SiteWorld
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TRUE_ROPE_FACTORS = (0.9, 1.05)  # EA, linear mass: the plant's rope against the robot file's
 CORE_SHARE_GOAL = 0.5
+ROPE = "steel-6x19-6.4mm"  # the examples' cables are ideal: every cable of this rope
 DRUM_SPEED_MPS = 0.5  # the drums pay out and reel in at this speed while steps are timed
 FLEET_START_M = (0.0, 0.0, 3.0)
 FLEET_ENDS_M = ((-1.5, -0.5, 3.0), (1.5, 0.5, 3.0))
 
 
+def with_rope(name: str) -> Robot:
+    """The example robot file ``name`` with every cable of ROPE."""
+    data = robot_to_dict(load_robot(EXAMPLES / f"{name}.toml"))
+    return parse_robot(data | {"cable": {"rope": ROPE}}, f"{name} + {ROPE}")
+
+
 def examples() -> dict[str, tuple[Robot, list[TruckConfig]]]:
-    """The paper's triangle and the four-pair square (given the paper's steel rope), with truck files (the
-    fourth truck a copy of the third)."""
-    triangle = load_robot(EXAMPLES / "paper-triangle.toml")
-    square_data = robot_to_dict(load_robot(EXAMPLES / "square-4pair.toml"))
-    square = parse_robot(square_data | {"cable": {"rope": "steel-6x19-6.4mm"}}, "square-4pair + steel")
+    """The paper's triangle and the four-pair square (given ROPE), with truck files (the fourth truck a copy
+    of the third)."""
+    triangle, square = with_rope("paper-triangle"), with_rope("square-4pair")
     trucks = [load_truck_config(EXAMPLES / f"truck-t{i}.toml") for i in (1, 2, 3)]
     trucks.append(dataclasses.replace(trucks[2], truck_id="t4"))
     return {"6 cables": (triangle, trucks[:3]), "8 cables": (square, trucks)}
@@ -130,7 +136,7 @@ def world_share(robot: Robot, trucks: list[TruckConfig], plant: str, seconds: fl
 
 def fleet_share(seconds: float, workdir: Path) -> dict[str, Any]:
     """The whole fleet on the dynamic plant, moving: the world process's core share over the moves."""
-    robot_path = EXAMPLES / "paper-triangle.toml"
+    robot_path = save_robot(with_rope("paper-triangle"), workdir / "paper-triangle-rope.toml")
     fleet = HilFleet(robot_path, [EXAMPLES / f"truck-t{i}.toml" for i in (1, 2, 3)], EXAMPLES / "site-paper.toml",
                      workdir, FLEET_START_M, max_clock_uncertainty_ms=10.0, cycle_hz=250.0, plant_hz=1000.0,
                      plant="dynamic", rope_stiffness_factor=TRUE_ROPE_FACTORS[0],
