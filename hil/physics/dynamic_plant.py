@@ -256,14 +256,14 @@ class DynamicPlant:
         self._first_segments = np.arange(cables) * per_cable
         self._last_segments = self._attachment_nodes - 1
         self._drag_per_free_mass = drag_per_mass * self._free_node[:-1]  # per node but the last (no drag at ends)
+        self._free_per_mass = self._free_node / rope.linear_mass_kg_per_m  # a node's inverse mass per segment length
         self._gravity = np.zeros((3, nodes))
         self._gravity[2] = -GRAVITY_MPS2 * self._free_node
         self._right = np.zeros((nodes - 1, 7))  # the elongation right-hand side and the body's six columns
+        self._pulls = np.zeros((3, nodes + 1))  # each segment's pull, between a zero column either side
         self._levers_bt = self._levers_b.T.copy()
         self._mass_template = np.zeros((6, 6))
         self._mass_template[:3, :3] = self._mass_kg * _I3
-        self._inverse_template = np.zeros((6, 6))
-        self._inverse_template[:3, :3] = _I3 / self._mass_kg
         self.place(position_m)
         chords_m = np.linalg.norm(self._points[:, -1] - self._pulleys, axis=1)
         self.set_lengths(np.bincount(self._pair_of_cable, chords_m) / self._cables_per_pair)
@@ -379,22 +379,24 @@ class DynamicPlant:
         length = np.sqrt((d * d).sum(axis=0))
         e = d / length
         segment_m = self._segment_m[self._cable_of_segment]
-        weights = (1.0 / (self.rope.linear_mass_kg_per_m * self._segment_m))[self._cable_of_node] * self._free_node
+        weights = (1.0 / self._segment_m)[self._cable_of_node] * self._free_per_mass
         # Velocities after the explicit forces: gravity, air drag across the segment above each node, the ground.
         star = v + h * self._gravity
         if self.air_density_kgpm3 > 0.0:
             relative = air_mps[:, None] - v[:, :-1]
             across = relative - (relative * e).sum(axis=0) * e
             speed = np.sqrt((across * across).sum(axis=0))
-            star[:, :-1] += (h * speed * self._drag_per_free_mass) * across
+            star[:, :-1] += (speed * (h * self._drag_per_free_mass)) * across
         if float(x[2].min()) < self.ground_z_m:
             self._node_ground(star, h)
         attachment_star = star.reshape(3, len(levers[0]), -1)[:, :, -1]
         if held:
             attachment_star[...] = 0.0
         else:
-            body_star, matrix, inverse = self._body_free(h, levers, air_mps)
-            attachment_star[...] = body_star[:3, None] + _skew(body_star[3:]) @ levers
+            body_star, matrix = self._body_free(h, levers, air_mps)
+            wx, wy, wz = body_star[3:].tolist()
+            turn = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])  # omega x lever
+            attachment_star[...] = body_star[:3, None] + turn @ levers
         # The segments' tensions: (1 / (theta h k + c) + h J M^-1 J^T) lambda = k stretch / (theta h k + c) + J v*.
         tau, th = self.damping_time_s, THETA * h
         gain = 1.0 / (th + tau)
@@ -404,52 +406,57 @@ class DynamicPlant:
             right -= (tau * gain) * (segment_rate / self._segment_m)[self._cable_of_segment] * length
         diagonal = segment_m * (gain / self.rope.axial_stiffness_n) + h * (weights[:-1] + weights[1:])
         off = (-h * weights[1:-1]) * (e[:, :-1] * e[:, 1:]).sum(axis=0)
-        rows = np.zeros((6, len(levers[0])))  # each cable's last segment: its elongation rate per body velocity
-        if not held:
+        if held:
+            rows, matrix = None, None
+        else:  # each cable's last segment: its elongation rate per body velocity
             last_e = e[:, self._last_segments]
-            rows[:3] = last_e
-            rows[3:] = levers[_NEXT] * last_e[_AFTER] - levers[_AFTER] * last_e[_NEXT]
+            rows = np.concatenate([last_e, levers[_NEXT] * last_e[_AFTER] - levers[_AFTER] * last_e[_NEXT]])
         active = self._real_segment & (right > 0.0)
-        tension = self._solve_tensions(diagonal, off, right, rows, active, None if held else matrix, h)
+        tension, body_change = self._solve_tensions(diagonal, off, right, rows, active, matrix, h)
         for _ in range(2):  # a segment that would push: slack, and the others again without it
             if float(tension.min()) >= 0.0:
                 break
             active &= tension > 0.0
-            tension = self._solve_tensions(diagonal, off, right, rows, active, None if held else matrix, h)
-        tension = np.maximum(tension, 0.0)
+            tension, body_change = self._solve_tensions(diagonal, off, right, rows, active, matrix, h)
+        else:
+            pushing = np.minimum(tension, 0.0)
+            if rows is not None and pushing.any():  # the body's change was for the pushes too: take them out
+                body_change = body_change - h * np.linalg.solve(matrix, rows @ pushing[self._last_segments])
+            tension = np.maximum(tension, 0.0)
         # The motion.
-        pull = tension * e
-        node_force = np.zeros_like(x)
-        node_force[:, :-1] = pull
-        node_force[:, 1:] -= pull
-        v[...] = star + (h * weights) * node_force
+        pulls = self._pulls  # (3, nodes + 1): each segment's pull, a zero column either side
+        np.multiply(tension, e, out=pulls[:, 1:-1])
+        v[...] = star + (h * weights) * (pulls[:, 1:] - pulls[:, :-1])
         x += h * v
         if not held:
-            body = body_star - h * (inverse @ (rows @ tension[self._last_segments]))
+            body = body_star - body_change
             self._com_velocity, self._omega = body[:3], body[3:]
             self._com = self._com + h * self._com_velocity
             self._rotation = _rotation(h * self._omega) @ rotation
         self._tension, self._length_m = tension, length
 
-    def _solve_tensions(self, diagonal: np.ndarray, off: np.ndarray, right: np.ndarray, rows: np.ndarray,
-                        active: np.ndarray, matrix: np.ndarray | None, h: float) -> np.ndarray:
-        """The active segments' tensions (0 elsewhere): the tridiagonal system of every cable in a row (one
-        LAPACK call with the body's six columns) and the platform's Woodbury correction (``matrix``: its
-        effective mass; None: held)."""
+    def _solve_tensions(self, diagonal: np.ndarray, off: np.ndarray, right: np.ndarray, rows: np.ndarray | None,
+                        active: np.ndarray, matrix: np.ndarray | None, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """The active segments' tensions (0 elsewhere) and the change of the body's velocity they make: the
+        tridiagonal system of every cable in a row (one LAPACK call with the body's six columns) and the
+        platform's Woodbury correction (``rows``: the last segments' rows of J per body velocity, (6, c);
+        ``matrix``: the body's effective mass; None: held). With S = rows T^-1 rows^T, the correction
+        y = (M / h + S)^-1 rows T^-1 right is the body's change itself: h M^-1 rows lambda = y."""
         stacked = self._right
         stacked[:, 0] = right * active
         if np.count_nonzero(active) < self._real_count:  # a slack segment: decoupled from its neighbours
             diagonal = np.where(active, diagonal, 1.0)
             off = off * (active[:-1] & active[1:])
-            rows = rows * active[self._last_segments]
+            if rows is not None:
+                rows = rows * active[self._last_segments]
+        if rows is None:
+            return lapack.dptsv(diagonal, off, stacked[:, :1])[2][:, 0], np.zeros(6)
         stacked[self._last_segments, 1:] = rows.T  # the other rows of the body's columns stay 0
         solution = lapack.dptsv(diagonal, off, stacked)[2]
-        if matrix is None:
-            return solution[:, 0]
         last = solution[self._last_segments]
-        small = matrix / h + rows @ last[:, 1:]
-        correction = lapack.dposv(small, rows @ last[:, 0])[1]
-        return solution[:, 0] - solution[:, 1:] @ correction
+        assert matrix is not None
+        correction = lapack.dposv(matrix / h + rows @ last[:, 1:], rows @ last[:, 0])[1]
+        return solution[:, 0] - solution[:, 1:] @ correction, correction
 
     def _node_ground(self, star: np.ndarray, h: float) -> None:
         """Free nodes below the ground: an explicit spring up that their weight presses NODE_GROUND_DEPTH_M
@@ -461,11 +468,10 @@ class DynamicPlant:
         star[2] += h * (rate * rate * depth - 2.0 * rate * self._v[2] * below)
         star[:2] -= (h * 2.0 * rate) * self._v[:2] * below
 
-    def _body_free(self, h: float, levers: np.ndarray, air_mps: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _body_free(self, h: float, levers: np.ndarray, air_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The platform's velocity (v, omega) after the explicit forces (gravity, the cables' end half
-        segments, the tether at P, air drag, the gyroscopic torque, the ground's springs), its effective mass
-        and that mass's inverse (6x6; the ground's springs at contact implicit in them). ``levers`` (3, c)."""
+        segments, the tether at P, air drag, the gyroscopic torque, the ground's springs) and its effective
+        mass (6x6; the ground's springs at contact implicit in it). ``levers`` (3, c)."""
         rotation, omega, mass = self._rotation, self._omega, self._mass_kg
         inertia = rotation @ self._inertia_b @ rotation.T
         half_weight = (0.5 * self.rope.weight_n_per_m) * self._segment_m  # the cables' end half segments
@@ -477,20 +483,18 @@ class DynamicPlant:
         load = self.payload_n
         # Torques: the gyroscopic term, the half weights at the attachments, the tether at P (both down).
         torque = np.array([wz * ly - wy * lz - my + load * cy, wx * lz - wz * lx + mx - load * cx, wy * lx - wx * ly])
-        fx, fy, fz = 0.0, 0.0, -(mass * GRAVITY_MPS2 + float(half_weight.sum()) + load)
+        fx, fy, fz = 0.0, 0.0, -(mass * GRAVITY_MPS2 + sum(half_weight.tolist()) + load)
         if self.air_density_kgpm3 > 0.0:
             ax, ay, az = air_mps.tolist()
             rx, ry, rz = ax - vx, ay - vy, az - vz
             drag = 0.5 * self.air_density_kgpm3 * self.drag_area_m2 * math.sqrt(rx * rx + ry * ry + rz * rz)
             fx, fy, fz = fx + drag * rx, fy + drag * ry, fz + drag * rz
-        matrix, inverse = self._mass_template.copy(), self._inverse_template.copy()
+        matrix = self._mass_template.copy()
         matrix[3:, 3:] = inertia
         heights = self._com[2] + rotation[2] @ self._contacts_bt
         if float(heights.min()) >= self.ground_z_m:
-            inverse[3:, 3:] = rotation @ self._inverse_inertia_b @ rotation.T
-            turn = omega + h * (inverse[3:, 3:] @ torque)
-            return np.array([vx + h * fx / mass, vy + h * fy / mass, vz + h * fz / mass, *turn.tolist()]), \
-                matrix, inverse
+            turn = omega + h * (rotation @ (self._inverse_inertia_b @ (torque @ rotation)))
+            return np.array([vx + h * fx / mass, vy + h * fy / mass, vz + h * fz / mass, *turn.tolist()]), matrix
         velocity = np.concatenate([self._com_velocity, omega])
         wrench = np.concatenate([[fx, fy, fz], torque])
         below = heights < self.ground_z_m
@@ -512,8 +516,7 @@ class DynamicPlant:
         coupling[:, :, 3:] = -_skew(arms)
         implicit = np.einsum("kji,kjl,klm->im", coupling, blocks, coupling)
         matrix += implicit
-        inverse = np.linalg.inv(matrix)
-        return velocity + inverse @ (h * wrench - implicit @ velocity), matrix, inverse
+        return velocity + np.linalg.solve(matrix, h * wrench - implicit @ velocity), matrix
 
     # --- statics ---------------------------------------------------------------------------------
     def relax(self, tolerance_m: float = RELAX_TOLERANCE_M, iterations: int = RELAX_ITERATIONS) -> int:
