@@ -840,7 +840,7 @@ class EmulatedDrive:
     def shaft_counts(self, now_s: float) -> float:
         """The true shaft position (``motor_counts``, position units) at ``now_s``, part way along an
         interpolation segment."""
-        with self._locked():
+        with self._lock:  # emits nothing: no outbox to flush
             until_s = min(now_s, self._segment_end_s)
             shaft_inc = self._shaft_inc
             if until_s > self._moved_s and self._csp_active():

@@ -147,8 +147,9 @@ class DynamicState:
         self.position_m = plant.position_m  # (3,) the control point P
         self.rotation = plant._rotation.copy()  # (3, 3) platform frame -> world
         self.angular_velocity_rps = plant._omega.copy()  # (3,) world frame
-        lever = self.position_m - plant._com
-        self.velocity_mps = plant._com_velocity + _cross(self.angular_velocity_rps, lever)  # (3,) of P
+        wx, wy, wz = plant._omega.tolist()
+        lx, ly, lz = (self.position_m - plant._com).tolist()
+        self.velocity_mps = plant._com_velocity + np.array([wy * lz - wz * ly, wz * lx - wx * lz, wx * ly - wy * lx])
         self._plant = plant  # for its rope and its node and segment numbering, which never change
         self._x = plant._x.copy()  # (3, nodes)
         self._tension = plant._tension.copy()  # (segments of every cable,)
