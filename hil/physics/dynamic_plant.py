@@ -419,11 +419,10 @@ class DynamicPlant:
                 break
             active &= tension > 0.0
             tension, body_change = self._solve_tensions(diagonal, off, right, rows, active, matrix, h)
-        else:
-            pushing = np.minimum(tension, 0.0)
-            if rows is not None and pushing.any():  # the body's change was for the pushes too: take them out
-                body_change = body_change - h * np.linalg.solve(matrix, rows @ pushing[self._last_segments])
+        else:  # still pushing: those segments pull nothing, and the body changes by the pulls left
             tension = np.maximum(tension, 0.0)
+            if rows is not None:
+                body_change = h * np.linalg.solve(matrix, rows @ tension[self._last_segments])
         # The motion.
         pulls = self._pulls  # (3, nodes + 1): each segment's pull, a zero column either side
         np.multiply(tension, e, out=pulls[:, 1:-1])
