@@ -14,8 +14,9 @@
   against the issue's goal of at most 50 % of a core for the dynamic one; the plant's steps, catch-up steps
   and overruns meanwhile;
 - fleet: the whole HIL fleet (``hil.fleet.HilFleet``: world, coordinator and three agents as processes) on the
-  dynamic plant at 1 kHz, moving back and forth at 0.5 m/s for ``--fleet-seconds``: the world process's share
-  of a core (from /proc) while the drives follow the agents' setpoints. Without sag compensation the
+  dynamic plant stepping at 1 kHz (waking at 1 kHz, and at the agents' 250 Hz with 4 steps a wake), moving
+  back and forth at 0.5 m/s for ``--fleet-seconds`` each: the world process's share of a core (from /proc)
+  while the drives follow the agents' setpoints. Without sag compensation the
   coordinator's snag check stops most moves and refuses starts while a stop rings (counted); a pair that a
   stop rings slack trips its agent's guard (reset and counted).
 
@@ -134,11 +135,12 @@ def world_share(robot: Robot, trucks: list[TruckConfig], plant: str, seconds: fl
             "overruns": after["overruns"] - before["overruns"], "dropped s": after["dropped_s"] - before["dropped_s"]}
 
 
-def fleet_share(seconds: float, workdir: Path) -> dict[str, Any]:
-    """The whole fleet on the dynamic plant, moving: the world process's core share over the moves."""
+def fleet_share(seconds: float, workdir: Path, plant_hz: float) -> dict[str, Any]:
+    """The whole fleet on the dynamic plant (waking at ``plant_hz``), moving: the world process's core share
+    over the moves."""
     robot_path = save_robot(with_rope("paper-triangle"), workdir / "paper-triangle-rope.toml")
     fleet = HilFleet(robot_path, [EXAMPLES / f"truck-t{i}.toml" for i in (1, 2, 3)], EXAMPLES / "site-paper.toml",
-                     workdir, FLEET_START_M, max_clock_uncertainty_ms=10.0, cycle_hz=250.0, plant_hz=1000.0,
+                     workdir, FLEET_START_M, max_clock_uncertainty_ms=10.0, cycle_hz=250.0, plant_hz=plant_hz,
                      plant="dynamic", rope_stiffness_factor=TRUE_ROPE_FACTORS[0],
                      rope_mass_factor=TRUE_ROPE_FACTORS[1])
     with fleet, CoordinatorClient(fleet.endpoint, fleet.site_name, timeout_s=20.0,
@@ -159,7 +161,7 @@ def fleet_share(seconds: float, workdir: Path) -> dict[str, Any]:
             ends.append(end["state"] + ("" if end["state"] == "done" else f" ({end['reason'].split(':')[0]})"))
         cpu, wall = process_cpu_s(world) - cpu, time.monotonic() - wall
         after = fleet.world_request({"query": "plant"})["plant"]
-    return {"plant": "dynamic", "plant_hz": 1000.0, "moves": {end: ends.count(end) for end in set(ends)},
+    return {"plant": "dynamic", "plant_hz": plant_hz, "moves": {end: ends.count(end) for end in set(ends)},
             "fault resets": resets, "core share": cpu / wall,
             "steps per s": (after["steps"] - before["steps"]) / wall,
             "catch-up steps": after["catch_up_steps"] - before["catch_up_steps"],
@@ -196,8 +198,9 @@ def main(argv: list[str] | None = None) -> None:
     shares["drives idle, 8 cables, dynamic, 4 steps a wake"] = world_share(square, square_trucks, "dynamic",
                                                                            args.seconds, 250.0)
     if not args.no_fleet:
-        shares["fleet moving at 0.5 m/s, 6 cables"] = fleet_share(
-            args.fleet_seconds, Path(tempfile.mkdtemp(prefix="rdcr-bench-plant-fleet-")))
+        for plant_hz, wake in ((1000.0, ""), (250.0, ", 4 steps a wake")):
+            shares[f"fleet moving at 0.5 m/s, 6 cables{wake}"] = fleet_share(
+                args.fleet_seconds, Path(tempfile.mkdtemp(prefix="rdcr-bench-plant-fleet-")), plant_hz)
     print()
     print(share_table(shares))
     for name, share in shares.items():
