@@ -3,9 +3,9 @@ in exit 2 or 3 with one line on stderr, the JSON error with --json, no traceback
 
 - every numeric argument of every command (found by walking the parser, so a new one is covered) given a
   value outside its documented range, not finite, or not a number;
-- every input file the CLI reads (robot, site, measurements, no-park zones in TOML and GeoJSON, a site's
-  GeoJSON search area, the truck file), with one numeric field made absurd, one field of the wrong type,
-  or random bytes for the whole file.
+- every input file the CLI reads (robot, site, measurements, a stretch test, no-park zones in TOML and
+  GeoJSON, a site's GeoJSON search area, the truck file), with one numeric field made absurd, one field of the
+  wrong type, or random bytes for the whole file.
 
 Each test prints how many examples it ran (``fuzz: <test>: N examples``):
 ``python -m pytest -n 0 -s -q tests/test_fuzz_cli.py | grep -o 'fuzz: .*'``.
@@ -264,6 +264,9 @@ def _input_files(folder: Path) -> list[InputFile]:
         InputFile("site", site, lambda f, _: [*plan, str(f), str(robot)]),
         InputFile("measurements", EXAMPLES / "measurements-paper.toml",
                   lambda f, _: ["calibrate", "ground", str(robot), str(f), "-o", "calibrated.toml"]),
+        InputFile("stretch test", EXAMPLES / "stretch-paper.toml",
+                  lambda f, _: ["calibrate", "stretch", str(EXAMPLES / "paper-triangle-steel.toml"), str(f), "-o",
+                                "roped.toml"]),
         InputFile("no-park zones", zones, lambda f, _: [*plan, str(site), str(robot), "--no-park", str(f)]),
         InputFile("no-park GeoJSON", zones_json, lambda f, _: [*plan, str(site), str(robot), "--no-park", str(f)],
                   json_file=True),
@@ -273,8 +276,8 @@ def _input_files(folder: Path) -> list[InputFile]:
     ]
 
 
-FILE_KINDS = ["robot", "site", "measurements", "no-park zones", "no-park GeoJSON", "search-area GeoJSON",
-              "truck file"]
+FILE_KINDS = ["robot", "site", "measurements", "stretch test", "no-park zones", "no-park GeoJSON",
+              "search-area GeoJSON", "truck file"]
 
 
 @pytest.fixture

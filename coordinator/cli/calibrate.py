@@ -5,6 +5,7 @@
     rdcr calibrate suggest ROBOT.toml [MEASUREMENTS.toml] [--count N] [--site SITE.toml]
     rdcr calibrate align ROBOT.toml --heading TRUCK/WINCH=DEG ... [--at X Y Z]
     rdcr calibrate guided ROBOT.toml MEASUREMENTS.toml [--site SITE.toml] ...   (coordinator/cli/guided.py)
+    rdcr calibrate stretch ROBOT.toml READINGS.toml -o CALIBRATED.toml
 
 Outputs never replace an existing file (the input included). ``ground`` refuses to write when a point
 fails the outlier test, unless it is dropped (``--drop``) or accepted (``--accept-outliers``). This is
@@ -14,6 +15,7 @@ the one coordinator module that imports ``firmware_host.gnss`` (the CLI may impo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -83,6 +85,34 @@ def _ground(args: argparse.Namespace) -> CommandResult:
         f"{worst.key}); report: {json_path.name}"
     )
     save_robot(result.robot, output, header=header)
+    write_reports(json_path, text_path, payload, text)
+    payload["output"] = str(output)
+    payload["report_files"] = [str(json_path), str(text_path)]
+    return CommandResult(payload, f"{text}\nwrote {output} and {json_path.name}, {text_path.name}",
+                         files=[str(output), str(json_path), str(text_path)])
+
+
+def _stretch(args: argparse.Namespace) -> CommandResult:
+    from coordinator.calibration.stretch_test import (
+        fit_stretch_test,
+        load_stretch_test,
+        stretch_report,
+        stretch_report_text,
+    )
+
+    robot = load_robot(args.robot)
+    test = load_stretch_test(args.readings)
+    if test.robot_name is not None and test.robot_name != robot.name:
+        raise InputError(f"{test.source}: taken with robot '{test.robot_name}', but the robot file {robot.source} "
+                         f"is '{robot.name}'")
+    output, json_path, text_path = _check_output(args.output, args.robot, args.readings)
+    fit = fit_stretch_test(robot, test.held_at_m, test.readings, test.tension_sigma_n)
+    assert robot.cable is not None
+    payload = stretch_report(fit)
+    text = stretch_report_text(fit, robot.cable)
+    header = (f"Rope from `rdcr calibrate stretch` at {utc_stamp()} from {args.readings} ({len(test.readings)} "
+              f"steps); report: {json_path.name}")
+    save_robot(dataclasses.replace(robot, cable=fit.rope), output, header=header)
     write_reports(json_path, text_path, payload, text)
     payload["output"] = str(output)
     payload["report_files"] = [str(json_path), str(text_path)]
@@ -270,6 +300,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="also fit the rope's axial stiffness and linear mass (robot file with a [cable]; points "
                              "at several heights across the workspace)")
     ground.set_defaults(handler=_ground)
+
+    stretch = commands.add_parser("stretch", help="the rope's EA and linear mass from a stretch test's readings")
+    stretch.add_argument("robot", help="robot file (its [cable] is the rope to fit)")
+    stretch.add_argument("readings", help="stretch-test readings (READINGS.toml: docs/calibration.md)")
+    stretch.add_argument("-o", "--output", required=True, help="robot file with the fitted rope (must not exist)")
+    stretch.set_defaults(handler=_stretch)
 
     gps = commands.add_parser("gps", help="pole tops from GNSS receivers: one on a port, or every truck's (--fleet)")
     gps.add_argument("robot")

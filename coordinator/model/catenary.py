@@ -344,3 +344,28 @@ def position_from_drum_lengths_m(robot: Robot, lengths_m: np.ndarray) -> np.ndar
         if np.max(np.abs(move)) < _FK_TOLERANCE_M:
             break
     return position
+
+
+def held_pair_tensions_n(robot: Robot, position_m: np.ndarray, lengths_m: np.ndarray) -> np.ndarray:
+    """(N, n) each pair's tension at its pulleys (the sum of its two cables': what the winch carries) with the
+    platform held level at ``position_m`` (3,) (resting on the ground, say) and the pairs' drum lengths (N, n):
+    each real cable an elastic catenary of that unstrained length between its pulley and its attachment. A pair
+    too long to be taut between them pulls (almost) nothing: CableModelError, naming it."""
+    rope = robot.cable
+    if rope is None:
+        raise CableModelError("held tensions need a rope: ideal cables are inextensible")
+    lengths = np.asarray(lengths_m, dtype=float).reshape(-1, robot.pair_count)
+    chords = robot.pulleys_m - (np.asarray(position_m, dtype=float) + robot.attachments_m)  # (n, 2, 3)
+    span = np.broadcast_to(np.linalg.norm(chords[..., :2], axis=-1), (len(lengths), robot.pair_count, 2))
+    height = np.broadcast_to(chords[..., 2], span.shape)
+    chord = np.hypot(span, height)
+    cable_length = np.repeat(lengths[..., None], 2, axis=2)
+    # Start from the straight cable's strain (at least a newton's worth) along its chord.
+    tension = np.maximum(rope.axial_stiffness_n * (chord / cable_length - 1.0), _MIN_GUESS_TENSION_N)
+    h_n, v_n = tension * span / chord, tension * height / chord - 0.5 * rope.weight_n_per_m * cable_length
+    h_n, v_n, closed, _ = _solve_closure(h_n, v_n, cable_length, span, height, rope)
+    if not np.all(closed & (h_n > 0.0)):
+        index = np.argwhere(~(closed & (h_n > 0.0)))[0]
+        raise CableModelError(f"pair {robot.keys[index[1]]} at {lengths[index[0], index[1]]:.4f} m is not taut "
+                              f"between its pulley and the held platform at {np.round(position_m, 3).tolist()}")
+    return np.hypot(h_n, v_n + rope.weight_n_per_m * cable_length).sum(axis=2)
