@@ -30,7 +30,8 @@ pytestmark = pytest.mark.hil
 
 RDCR = str(Path(sys.executable).parent / "rdcr")
 SCAN_Z_M = 7.5
-SCAN_SPEED_MPS = 1.0  # the coordinator's limit and the scan's speed: the whole search area in about 90 s
+SCAN_SPEED_MPS = 1.0  # the coordinator's limit and the scan's speed
+SCAN_OVERLAP = 0.15  # three passes: the whole search area in about 70 s
 SCAN_ATTEMPTS = 3
 START_ATTEMPTS = 5
 # The platform follows its plan within centimetres (path deviation): this far beyond the area's edge counts as
@@ -41,8 +42,9 @@ ON_AREA_M = 0.05
 class Cli:
     """Runs `rdcr ... --json` against one fleet's coordinator."""
 
-    def __init__(self, fleet: HilFleet) -> None:
+    def __init__(self, fleet: HilFleet, client: CoordinatorClient) -> None:
         self.connection = ["--connect", fleet.endpoint, "--site-name", fleet.site_name, "--keys", str(fleet.key_path)]
+        self.client = client
 
     def __call__(self, *argv: str, timeout_s: float = 120.0) -> tuple[int, dict[str, Any]]:
         done = subprocess.run([RDCR, *argv, *self.connection, "--json"], capture_output=True, text=True,
@@ -52,8 +54,10 @@ class Cli:
         return done.returncode, json.loads(lines[-1]) if lines else {}
 
     def until_accepted(self, *argv: str, attempts: int = 3, timeout_s: float = 120.0) -> dict[str, Any]:
-        """A move-like command, tried again when the loaded machine refused it for timing."""
+        """A move-like command, tried again when the loaded machine refused it for timing (a fault a stall of the
+        machine tripped, such as a drive heartbeat, reset first: ``hil.fleet.wait_ready``)."""
         for _ in range(attempts):
+            wait_ready(self.client)
             code, payload = self(*argv, timeout_s=timeout_s)
             if code == 0:
                 return payload
@@ -85,7 +89,7 @@ def fleet(tmp_path_factory: pytest.TempPathFactory):
 @pytest.mark.timeout(400)
 def test_the_site_workflow_from_the_command_line(fleet):
     fleet, client = fleet
-    rdcr = Cli(fleet)
+    rdcr = Cli(fleet, client)
     robot = load_robot(ROBOT_FILE)
 
     # Bad arguments never reach the coordinator, and say what is wrong.
@@ -152,7 +156,7 @@ def test_a_footprint_planned_scan_covers_the_example_sites_search_area(fleet):
     with its coverage and time reported, the platform never outside the area, and the flown path seeing what the
     plan reported."""
     fleet, client = fleet
-    rdcr = Cli(fleet)
+    rdcr = Cli(fleet, client)
     robot = load_robot(ROBOT_FILE)
     camera = robot.cameras[0]
     area = load_site(SITE_FILE).search_area_m
@@ -164,7 +168,7 @@ def test_a_footprint_planned_scan_covers_the_example_sites_search_area(fleet):
         wait_ready(client)  # resets a stall-tripped fault
         mark, began_utc_s = log.mark(), time.time()
         code, result = rdcr("scan", "site", "--site", str(SITE_FILE), "--robot", str(ROBOT_FILE), "--height",
-                            str(SCAN_Z_M), "--overlap", "0.3", "--speed", str(SCAN_SPEED_MPS), "--wait",
+                            str(SCAN_Z_M), "--overlap", str(SCAN_OVERLAP), "--speed", str(SCAN_SPEED_MPS), "--wait",
                             timeout_s=400.0)
         if code == 0:
             break
