@@ -8,11 +8,14 @@ from __future__ import annotations
 
 import getpass
 import itertools
+import math
 import os
 import re
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import msgspec
 
@@ -42,6 +45,22 @@ class CoordinatorRefused(RdcrError):
 
 
 _clients = itertools.count(1)
+
+
+def clock_health(uncertainty_s: float | None) -> str:
+    """A truck's clock in words from the coordinator's error bound on its offset: "synchronised within 0.3 ms"
+    (the bound rounded up to 0.1 ms), or "not synchronised" while it has none. The offset itself (the truck's
+    clock origin) means nothing to an operator."""
+    if uncertainty_s is None:
+        return "not synchronised"
+    return f"synchronised within {math.ceil(uncertainty_s * 1e4 - 1e-9) / 10:.1f} ms"
+
+
+def not_ready_besides_move(status: dict[str, Any]) -> list[str]:
+    """What in a status reply forbids a new move, but the move in progress itself (shown as running)."""
+    move = status.get("move")
+    running = f"move {move['move_id']} is still " if move else None
+    return [problem for problem in status["not_ready"] if running is None or not problem.startswith(running)]
 
 
 def operator_name() -> str:
@@ -102,6 +121,21 @@ class CoordinatorClient:
             time.sleep(0.05)
         raise NoCoordinator(f"no coordinator of site {self.site!r} answered at {self.connect} within "
                             f"{self.timeout_s:g} s (is rdcr-coordinator running and listening there?)")
+
+    def subscribe_estimate(self, on_estimate: Callable[[p.Estimate, float], None]) -> Any:
+        """Call ``on_estimate(estimate, time_s)`` (``time_s``: the coordinator's clock when it was published) for
+        every end-effector estimate the coordinator publishes (about 25 Hz), on a Zenoh thread; unreadable ones
+        are skipped. Returns the subscriber (undeclared when the session closes)."""
+        key = p.estimate_key(self.site)
+
+        def on_sample(sample: Any) -> None:
+            try:
+                message = p.unpack(sample.payload, key, p.Estimate)
+            except p.ProtocolError:
+                return
+            on_estimate(message.body, message.header.time_s)
+
+        return self.session.declare_subscriber(key, on_sample)
 
     def request(self, body: msgspec.Struct) -> p.OperatorReply:
         """Send one request and return the coordinator's reply (NoCoordinator if none comes; InputError for

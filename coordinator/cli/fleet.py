@@ -41,6 +41,8 @@ from coordinator.client import (
     DEFAULT_TIMEOUT_S,
     CoordinatorClient,
     CoordinatorRefused,
+    clock_health,
+    not_ready_besides_move,
 )
 from coordinator.errors import InputError, Refusal
 from coordinator.model import limits
@@ -279,13 +281,12 @@ def format_status(status: dict[str, Any]) -> str:
     lines = [f"site {status['site']}  robot {status['robot']} ({status['robot_hash'][:12]})  "
              f"e-stop {'LATCHED: ' + status['estop_reason'] if status['estop_latched'] else 'clear'}  "
              f"ready {'yes' if status['ready'] else 'no'}"]
-    header = (f"{'truck':<8}{'present':<9}{'offset ms':>10}{'unc ms':>8}{'age ms':>8}  {'winch':<6}{'length m':>10}"
+    header = (f"{'truck':<8}{'present':<9}{'clock':<29}{'age ms':>8}  {'winch':<6}{'length m':>10}"
               f"{'rate m/s':>10}{'tension N':>11}  {'mode':<16}{'drive':<20}{'homed':<6}{'auth s':>7}  fault")
     lines += ["", header]
     for truck in status["trucks"]:
-        offset, uncertainty = truck["clock_offset_s"], truck["clock_uncertainty_s"]
         base = (f"{truck['name']:<8}{'yes' if truck['present'] else 'NO':<9}"
-                f"{_number(offset, '.3f', 1e3):>10}{_number(uncertainty, '.3f', 1e3):>8}"
+                f"{clock_health(truck['clock_uncertainty_s']):<29}"
                 f"{_number(truck['telemetry_age_s'], '.0f', 1e3):>8}  ")
         if not truck["winches"]:
             lines.append(base + (truck["absent_reason"] or "no telemetry"))
@@ -321,6 +322,7 @@ def format_status(status: dict[str, Any]) -> str:
                      f"{move['duration_s']:.1f} s{': ' + move['reason'] if move['reason'] else ''}")
     for fault in status.get("faults", []):
         lines.append(f"FAULT {fault}")
-    if not status["ready"]:
-        lines.append("not ready to move: " + "; ".join(status["not_ready"]))
+    problems = not_ready_besides_move(status)
+    if problems:
+        lines.append("not ready to move: " + "; ".join(problems))
     return "\n".join(lines)

@@ -36,6 +36,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "coordinator.cli.demo",
     "coordinator.cli.tether",
     "coordinator.cli.sitemap",
+    "coordinator.cli.console",
 )
 # Where the known commands live: a run imports only its command's module (scipy alone takes seconds to
 # import on a truck laptop); help, or a command not listed here, imports every module.
@@ -52,6 +53,7 @@ COMMAND_HOMES: dict[str, str] = {
     "demo": "coordinator.cli.demo",
     "tether": "coordinator.cli.tether",
     **dict.fromkeys(("mark", "marks", "map"), "coordinator.cli.sitemap"),
+    "console": "coordinator.cli.console",
 }
 
 

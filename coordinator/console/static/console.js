@@ -1,0 +1,306 @@
+// The RDCR console page: draws what the server pushes; sends only watch, stop and estop.
+"use strict";
+
+const SVG = "http://www.w3.org/2000/svg";
+const PATH_POINTS = 600;        // the end-effector's path: its last positions
+const SILENT_MS = 1000;         // no message for this long: the link counts as lost
+const STALE_MS = 400;           // no state for this long: what is shown is marked stale
+const BEEP_REPEAT_MS = 5000;    // an alarm still active beeps again this often
+
+const $ = (id) => document.getElementById(id);
+const stats = { frames: [], received: [], lastFrame: null };  // read by benchmarks/bench_console.py
+window.consoleStats = stats;
+
+let socket = null;
+let scene = null;
+let latest = null;        // the newest state, drawn at the next animation frame
+let drawn = null;
+let lastMessage = 0;
+let path = [];
+let alarmsHeard = new Map();
+let audio = null;
+
+function el(tag, attrs, parent) {
+  const node = document.createElementNS(SVG, tag);
+  for (const [k, v] of Object.entries(attrs || {})) node.setAttribute(k, v);
+  if (parent) parent.appendChild(node);
+  return node;
+}
+const pt = (p) => `${p[0]},${-p[1]}`;   // site metres (y north) to SVG (y down)
+const ring = (points) => points.map(pt).join(" ");
+const fmt = (v, d = 2) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
+function text(parent, html) { if (parent.innerHTML !== html) parent.innerHTML = html; }
+function esc(s) { return String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c])); }
+
+// --- the link ---------------------------------------------------------------------------------
+function setLink(up, words, stale = false) {
+  const link = $("link");
+  link.className = "link " + (up ? (stale ? "stale" : "up") : "down");
+  link.textContent = words;
+  $("estop").disabled = !up;
+  $("stop").disabled = !up;
+}
+
+function connect() {
+  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
+  socket = ws;
+  ws.onopen = () => { lastMessage = performance.now(); ws.send(JSON.stringify({ type: "watch" })); };
+  ws.onmessage = (event) => { lastMessage = performance.now(); handle(JSON.parse(event.data)); };
+  ws.onclose = () => {
+    if (socket === ws) socket = null;
+    setLink(false, "disconnected: e-stop unavailable here");
+    setTimeout(connect, 1000);
+  };
+}
+
+function send(type) {
+  if (!socket || socket.readyState !== WebSocket.OPEN) {
+    showReply(false, `${type}: disconnected, not sent: e-stop unavailable here`);
+    return;
+  }
+  socket.send(JSON.stringify({ type }));
+  showReply(true, `${type} sent...`);
+}
+
+function showReply(ok, message) {
+  const reply = $("reply");
+  reply.className = ok ? "" : "bad";
+  reply.textContent = message;
+}
+
+function handle(message) {
+  switch (message.type) {
+    case "hello":
+      setScene(message.scene);
+      if (message.workspace) setWorkspace(message.workspace);
+      setMap(message.map);
+      break;
+    case "state": latest = message; break;
+    case "workspace": setWorkspace(message); break;
+    case "map": setMap(message); break;
+    case "reply": showReply(message.ok, `${message.request}: ${message.message}`); break;
+    case "refused": showReply(false, `refused by the console: ${message.message}`); break;
+  }
+}
+
+// --- the static drawing ------------------------------------------------------------------------
+function setScene(s) {
+  scene = s;
+  const [x0, y0] = s.bounds_m.min, [x1, y1] = s.bounds_m.max;
+  const svg = $("site");
+  svg.setAttribute("viewBox", `${x0} ${-y1} ${x1 - x0} ${y1 - y0}`);
+  svg.dataset.fontM = String(Math.max(x1 - x0, y1 - y0) / 45);
+  const outline = $("outline");
+  outline.replaceChildren();
+  el("polygon", { class: "outline", points: ring(s.outline_m) }, outline);
+  el("polygon", { class: "area", points: ring(s.search_area_m) }, outline);
+  const trucks = $("trucks");
+  trucks.replaceChildren();
+  const labels = $("labels");
+  labels.replaceChildren();
+  const font = Number(svg.dataset.fontM);
+  for (const truck of s.trucks) {
+    const g = el("g", { class: "truck", "data-truck": truck.name, "data-x-m": truck.pole_top_m[0],
+      "data-y-m": truck.pole_top_m[1] }, trucks);
+    if (truck.base_m) {
+      el("line", { class: "pole", x1: truck.base_m[0], y1: -truck.base_m[1], x2: truck.pole_top_m[0],
+        y2: -truck.pole_top_m[1] }, g);
+      el("rect", { class: "truck-base", x: truck.base_m[0] - 1.2, y: -truck.base_m[1] - 1.2, width: 2.4, height: 2.4 }, g);
+    }
+    for (const pair of truck.pairs) {
+      for (const pulley of pair.pulleys_m) el("circle", { class: "pulley", cx: pulley[0], cy: -pulley[1], r: 0.5 }, g);
+    }
+    const label = el("text", { x: truck.pole_top_m[0] + font * 0.6, y: -truck.pole_top_m[1] - font * 0.6,
+      "font-size": font }, labels);
+    label.textContent = truck.name;
+  }
+  const cables = $("cables");
+  cables.replaceChildren();
+  for (const truck of s.trucks) {
+    for (const pair of truck.pairs) {
+      for (let i = 0; i < 2; i++) el("line", { class: "cable", "data-pair": pair.pair, "data-i": i }, cables);
+    }
+  }
+  path = [];
+}
+
+function polygons(group, list, cls) {
+  group.replaceChildren();
+  for (const polygon of list) {
+    const d = [polygon.exterior_m, ...polygon.holes_m].map((r) => "M" + r.map(pt).join("L") + "Z").join(" ");
+    el("path", { class: cls, d, "fill-rule": "evenodd" }, group);
+  }
+}
+
+function setWorkspace(w) {
+  polygons($("workspace"), w.polygons, "ws");
+  $("ws-z").textContent = `at z = ${fmt(w.z_m, 2)} m`;
+}
+
+function setMap(m) {
+  polygons($("coverage"), m.coverage, "seen");
+  const markers = $("markers");
+  markers.replaceChildren();
+  const font = Number($("site").dataset.fontM || 1);
+  for (const marker of m.markers) {
+    const [x, y] = marker.position_m;
+    const g = el("g", { class: "marker-group", "data-marker": marker.name }, markers);
+    el("circle", { class: `marker ${marker.kind}`, cx: x, cy: -y, r: font * 0.5 }, g);
+    const label = el("text", { x: x + font * 0.6, y: -y + font * 0.3, "font-size": font * 0.8 }, g);
+    label.textContent = `${marker.name} ${marker.kind}`;
+  }
+  text($("map-info"), `${m.markers.length} active marker(s); ${m.frames} camera frame(s) recorded` +
+    (m.note ? `<br><span class="stale">${esc(m.note)}</span>` : ""));
+}
+
+// --- the live drawing --------------------------------------------------------------------------
+function draw(state) {
+  const stale = state.status_age_s === null || state.status_age_s > 1.0;
+  const estimate = state.estimate;
+  const pairs = new Map();
+  for (const truck of state.trucks) for (const w of truck.winches) pairs.set(w.pair, w);
+  const platform = $("platform");
+  platform.setAttribute("class", estimate && !estimate.stale ? "" : "stale");
+  platform.style.display = estimate ? "" : "none";
+  if (estimate && scene) {
+    const [x, y, z] = estimate.position_m;
+    const ee = $("ee");
+    ee.setAttribute("cx", x); ee.setAttribute("cy", -y);
+    ee.dataset.xM = x; ee.dataset.yM = y; ee.dataset.zM = z;
+    const corners = scene.attachments_m.flat().map((a) => [x + a[0], y + a[1]]);
+    $("ee-shape").setAttribute("points", ring(corners));
+    const last = path[path.length - 1];
+    if (!last || Math.hypot(last[0] - x, last[1] - y) > 0.02) {
+      path.push([x, y]);
+      if (path.length > PATH_POINTS) path.shift();
+      $("path").setAttribute("points", ring(path));
+    }
+    scene.pairs.forEach((key, k) => {
+      const truck = scene.trucks.find((t) => t.pairs.some((p) => p.pair === key));
+      const pair = truck.pairs.find((p) => p.pair === key);
+      const w = pairs.get(key);
+      for (let i = 0; i < 2; i++) {
+        const line = $("cables").querySelector(`line[data-pair="${key}"][data-i="${i}"]`);
+        const a = scene.attachments_m[k][i];
+        line.setAttribute("x1", pair.pulleys_m[i][0]); line.setAttribute("y1", -pair.pulleys_m[i][1]);
+        line.setAttribute("x2", x + a[0]); line.setAttribute("y2", -(y + a[1]));
+        line.setAttribute("class", "cable " + (w ? w.tension_state : ""));
+      }
+    });
+    text($("position"), `x <b>${fmt(x)}</b> y <b>${fmt(y)}</b> z <b>${fmt(z)}</b> m, ` +
+      `${fmt(estimate.speed_mps, 2)} m/s` + (estimate.stale ? ` <span class="stale">STALE (${fmt(estimate.age_s, 1)} s old)</span>` : ""));
+  } else {
+    text($("position"), `<span class="bad">unknown</span>`);
+  }
+  for (const truck of state.trucks) {
+    const g = $("trucks").querySelector(`g[data-truck="${truck.name}"]`);
+    if (g) g.setAttribute("class", "truck" + (truck.present ? "" : " lost"));
+  }
+  drawTrucks(state.trucks);
+  drawMove(state.move);
+  const ready = state.ready ? `<span class="good">yes</span>` :
+    (state.not_ready.length ? `<span class="bad">no:</span> ${state.not_ready.map(esc).join("; ")}` :
+      (state.move ? "moving" : `<span class="bad">no</span>`));
+  text($("ready"), ready);
+  drawAlarms(state.alarms);
+  if (stale) setLink(true, "connected, but the coordinator is not answering: shown data STALE", true);
+  else setLink(true, state.estop && state.estop.latched ? "connected: E-STOP LATCHED" : "connected");
+}
+
+function drawTrucks(trucks) {
+  const html = trucks.map((truck) => {
+    const head = `<h3><span>${esc(truck.name)} ${truck.present ? "" : '<span class="bad">LOST</span>'}</span>` +
+      `<span class="${truck.clock_synchronised ? "good" : "bad"}">clock ${esc(truck.clock)}</span></h3>` +
+      (truck.stale ? `<div class="stale">telemetry STALE${truck.telemetry_age_s === null ? "" : ` (${fmt(truck.telemetry_age_s, 1)} s old)`}</div>` : "");
+    const winches = truck.winches.map((w) => {
+      let bar = "";
+      if (w.min_tension_n !== null) {
+        const top = Math.max(w.max_tension_n * 1.25, w.tension_n);
+        const pct = (v) => Math.max(0, Math.min(100, 100 * v / top));
+        bar = `<div class="window" style="left:${pct(w.min_tension_n)}%;width:${pct(w.max_tension_n) - pct(w.min_tension_n)}%"></div>` +
+          `<div class="value" style="left:${pct(w.tension_n)}%"></div>`;
+      }
+      return `<div class="winch" data-pair="${esc(w.pair)}"><b>${esc(w.winch)}</b>` +
+        `<div class="tension ${w.tension_state}">${bar}<span>${fmt(w.tension_n, 0)} N` +
+        (w.min_tension_n !== null ? ` (${fmt(w.min_tension_n, 0)}-${fmt(w.max_tension_n, 0)})` : "") + `</span></div>` +
+        `<div class="detail">${esc(w.drive_state)}, ${esc(w.mode)}${w.homed ? "" : ', <span class="bad">not homed</span>'}` +
+        `${w.length_m === null ? "" : `, ${fmt(w.length_m, 2)} m`}` +
+        `${w.fault ? ` <span class="bad">FAULT ${esc(w.fault)}</span>` : ""}</div></div>`;
+    }).join("");
+    const faults = truck.faults.map((f) => `<div class="bad">${esc(f)}</div>`).join("");
+    return `<div class="truck" data-truck="${esc(truck.name)}">${head}${winches}${faults}</div>`;
+  }).join("");
+  text($("truck-list"), html || `<span class="bad">no trucks reported</span>`);
+}
+
+function drawMove(move) {
+  if (!move) { text($("move"), "none"); $("move-bar").style.width = "0"; return; }
+  const eta = move.eta_s === null ? "" : `, ${fmt(move.eta_s, 0)} s to go`;
+  text($("move"), `${esc(move.move_id)} <b>${esc(move.state)}</b>: ${fmt(move.progress * 100, 0)} % of ` +
+    `${fmt(move.duration_s, 1)} s${eta}${move.reason ? ` (${esc(move.reason)})` : ""}`);
+  $("move-bar").style.width = `${Math.max(0, Math.min(100, move.progress * 100))}%`;
+}
+
+function drawAlarms(alarms) {
+  text($("alarms"), alarms.map((a) => `<div>${esc(a)}</div>`).join(""));
+  const now = performance.now();
+  let beep = false;
+  for (const alarm of alarms) {
+    const heard = alarmsHeard.get(alarm);
+    if (heard === undefined || now - heard > BEEP_REPEAT_MS) { alarmsHeard.set(alarm, now); beep = true; }
+  }
+  for (const alarm of alarmsHeard.keys()) if (!alarms.includes(alarm)) alarmsHeard.delete(alarm);
+  if (beep) sound();
+}
+
+function enableSound() {
+  if (audio) return;
+  try { audio = new AudioContext(); } catch (error) { audio = null; }
+  $("sound").hidden = true;
+}
+
+function sound() {
+  if (!audio) return;  // browsers allow sound only after a tap or a key: the alarm is shown meanwhile
+  try {
+    const osc = audio.createOscillator(), gain = audio.createGain();
+    osc.type = "square"; osc.frequency.value = 880;
+    gain.gain.value = 0.2;
+    osc.connect(gain).connect(audio.destination);
+    osc.start(); osc.stop(audio.currentTime + 0.25);
+  } catch (error) { /* no audio device: the alarm is still shown */ }
+}
+
+function frame(now) {
+  if (stats.lastFrame !== null) {
+    stats.frames.push(now - stats.lastFrame);
+    if (stats.frames.length > 5000) stats.frames.shift();
+  }
+  stats.lastFrame = now;
+  if (latest !== drawn && latest !== null) {
+    drawn = latest;
+    draw(latest);
+    if (latest.estimate && latest.estimate.sent_s !== null) {
+      stats.received.push([performance.timeOrigin + performance.now(), latest.estimate.sent_s]);
+      if (stats.received.length > 5000) stats.received.shift();
+    }
+  }
+  const silent = performance.now() - lastMessage;
+  if (socket && socket.readyState === WebSocket.OPEN) {
+    if (silent > SILENT_MS) socket.close();
+    else if (silent > STALE_MS) setLink(true, `connected, no update for ${fmt(silent / 1000, 1)} s: shown data STALE`, true);
+  }
+  requestAnimationFrame(frame);
+}
+
+document.addEventListener("pointerdown", enableSound);
+$("sound").addEventListener("click", enableSound);
+$("estop").addEventListener("click", () => send("estop"));
+$("stop").addEventListener("click", () => send("stop"));
+document.addEventListener("keydown", (event) => {
+  enableSound();
+  if (event.repeat) return;
+  if (event.code === "Space" || event.key === "Escape") { event.preventDefault(); send("estop"); }
+  else if (event.key === "s" || event.key === "S") { event.preventDefault(); send("stop"); }
+});
+connect();
+requestAnimationFrame(frame);
