@@ -14,11 +14,16 @@ vs actual path and the pair tensions, and tears everything down.
 The whole area takes about three minutes at the field's 0.5 m/s (the plan printed first says how long);
 ``--speed`` up to 1 m/s shortens it (the coordinator is started with that limit), but on a loaded machine
 the emulated drives' 5 cm following-error window then trips on a stall of the world process.
+
+``--console`` serves the crew's console (``rdcr console``) on the demo's coordinator while the scan flies, and
+keeps the HIL running with the console open after it, until Ctrl-C.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
 import tempfile
 import time
@@ -30,6 +35,7 @@ from typing import Any
 import numpy as np
 import shapely
 
+from coordinator.cli.console import add_listen_flag
 from coordinator.cli.fleet import format_status
 from coordinator.cli.main import CommandResult, Quantity
 from coordinator.cli.scan import format_plan, scan_capture
@@ -94,10 +100,29 @@ class DemoResult:
         }
 
 
+@dataclass(frozen=True)
+class _ConsoleHold:
+    """On leaving the demo's HIL (the scan done or failed, not interrupted): wait there for Ctrl-C, the console
+    open."""
+
+    url: str
+    show: Callable[[str], None]
+
+    def __call__(self, kind: type[BaseException] | None, *exc: object) -> bool:
+        if kind is not KeyboardInterrupt:
+            self.show(f"scan {'done' if kind is None else 'ended'}: the HIL keeps running with the console open at "
+                      f"{self.url}; Ctrl-C ends the demo")
+            with contextlib.suppress(KeyboardInterrupt):
+                signal.pause()
+        return False
+
+
 def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_mps: float = DEFAULT_SPEED_MPS,
-             show: Callable[[str], None] = print, map_plot_path: Path | None = None) -> DemoResult:
+             show: Callable[[str], None] = print, map_plot_path: Path | None = None,
+             console_listen: tuple[str, int] | None = None) -> DemoResult:
     """Run the demo; ``show`` receives the plan and the live status text. Every process ends before it returns.
-    ``map_plot_path``: where to draw the site map the scan recorded (``rdcr map show``'s figure)."""
+    ``map_plot_path``: where to draw the site map the scan recorded (``rdcr map show``'s figure);
+    ``console_listen``: serve the console there during the scan, and after it until Ctrl-C."""
     from hil.fleet import (  # the HIL only for this command
         HilFleet,
         bring_up,
@@ -126,8 +151,15 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
             last_shown[0] = time.monotonic()
             show(format_status(status))
 
-    with fleet:
+    with fleet, contextlib.ExitStack() as console_open:
         show(f"HIL fleet up: world, coordinator at {fleet.endpoint}, agents t1 t2 t3 (logs in {workdir})")
+        if console_listen is not None:
+            from coordinator.console.server import Console, ConsoleThread
+
+            console = console_open.enter_context(ConsoleThread(Console(robot, site, fleet.site_map_path,
+                                                                       fleet.endpoint, console_listen)))
+            show(f"console at {console.url}")
+            console_open.push(_ConsoleHold(console.url, show))
         with CoordinatorClient(fleet.endpoint, site.name, timeout_s=20.0, sender="rdcr-demo",
                                keyring=load_keyring(fleet.key_path)) as client:
             try:
@@ -208,7 +240,7 @@ def _demo(args: argparse.Namespace) -> CommandResult:
     if args.speed <= 0 or args.speed > 1.0:
         raise InputError(f"--speed must be within (0, 1] m/s, got {args.speed}")
     show = (lambda text: None) if args.json else (lambda text: print(text, flush=True))
-    result = run_demo(args.workdir, args.png, args.speed, show, args.map_png)
+    result = run_demo(args.workdir, args.png, args.speed, show, args.map_png, args.listen if args.console else None)
     summary = result.summary()
     deviation = summary["path_deviation_mm"]
     text = (f"scan done in {result.duration_s:.1f} s (planned {result.plan.duration_s:.1f} s), camera coverage "
@@ -231,4 +263,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("--workdir", type=Path, default=None, help="where logs go (default: a new temp folder)")
     demo.add_argument("--speed", type=Quantity(limits.SPEED_MPS), default=DEFAULT_SPEED_MPS,
                       help="scan speed, m/s (default %(default)s, the field's)")
+    demo.add_argument("--console", action="store_true",
+                      help="serve the crew's console during the scan, and keep the HIL running with it after the "
+                           "scan until Ctrl-C")
+    add_listen_flag(demo, "--console-listen")
     demo.set_defaults(handler=_demo)
