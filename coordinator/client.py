@@ -123,9 +123,9 @@ class CoordinatorClient:
                             f"{self.timeout_s:g} s (is rdcr-coordinator running and listening there?)")
 
     def subscribe_estimate(self, on_estimate: Callable[[p.Estimate, float], None]) -> Any:
-        """Call ``on_estimate(estimate, time_s)`` (``time_s``: the coordinator's clock when it was published) for
-        every end-effector estimate the coordinator publishes (about 25 Hz), on a Zenoh thread; unreadable ones
-        are skipped. Returns the subscriber (undeclared when the session closes)."""
+        """Call ``on_estimate(estimate, time_s)`` for every end-effector estimate the coordinator publishes (about
+        25 Hz; ``time_s``: its wall clock, Unix s, when published), on a Zenoh thread; unreadable ones are
+        skipped. Returns the subscriber (undeclared when the session closes)."""
         key = p.estimate_key(self.site)
 
         def on_sample(sample: Any) -> None:

@@ -150,7 +150,7 @@ def live_state(status: dict[str, Any] | None, status_received_s: float | None, e
     if status["estop_latched"]:
         alarms.append(f"e-stop latched: {status['estop_reason'] or 'no reason given'}")
     trucks = [_truck(truck, alarms) for truck in status["trucks"]]
-    alarms.extend(f"fault: {fault}" for fault in status["faults"])
+    alarms.extend(status["faults"])
     if position is None:
         alarms.append(f"end-effector position unknown: {status.get('estimate_error') or 'no estimate'}")
     elif state["estimate"]["stale"]:

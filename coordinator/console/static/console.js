@@ -6,9 +6,10 @@ const PATH_POINTS = 600;        // the end-effector's path: its last positions
 const SILENT_MS = 1000;         // no message for this long: the link counts as lost
 const STALE_MS = 400;           // no state for this long: what is shown is marked stale
 const BEEP_REPEAT_MS = 5000;    // an alarm still active beeps again this often
+const PANEL_MS = 100;           // the text panels are redrawn at most this often (the drawing at every state)
 
 const $ = (id) => document.getElementById(id);
-const stats = { frames: [], received: [], lastFrame: null };  // read by benchmarks/bench_console.py
+const stats = { frames: [], draws: [], received: [], lastFrame: null };  // read by benchmarks/bench_console.py
 window.consoleStats = stats;
 
 let socket = null;
@@ -16,6 +17,7 @@ let scene = null;
 let latest = null;        // the newest state, drawn at the next animation frame
 let drawn = null;
 let lastMessage = 0;
+let lastPanel = -Infinity;
 let path = [];
 let alarmsHeard = new Map();
 let audio = null;
@@ -154,7 +156,7 @@ function setMap(m) {
 }
 
 // --- the live drawing --------------------------------------------------------------------------
-function draw(state) {
+function draw(state, panels) {
   const stale = state.status_age_s === null || state.status_age_s > 1.0;
   const estimate = state.estimate;
   const pairs = new Map();
@@ -196,6 +198,7 @@ function draw(state) {
     const g = $("trucks").querySelector(`g[data-truck="${truck.name}"]`);
     if (g) g.setAttribute("class", "truck" + (truck.present ? "" : " lost"));
   }
+  if (!panels) return;
   drawTrucks(state.trucks);
   drawMove(state.move);
   const ready = state.ready ? `<span class="good">yes</span>` :
@@ -207,30 +210,62 @@ function draw(state) {
   else setLink(true, state.estop && state.estop.latched ? "connected: E-STOP LATCHED" : "connected");
 }
 
+// The trucks panel: built once per set of trucks and winches, then only what changed is written.
+let truckKey = null;
+
+function setText(node, value) { if (node.textContent !== value) node.textContent = value; }
+function setClass(node, value) { if (node.getAttribute("class") !== value) node.setAttribute("class", value); }
+function setStyle(node, property, value) { if (node.style[property] !== value) node.style[property] = value; }
+
+function buildTrucks(trucks) {
+  const list = $("truck-list");
+  list.innerHTML = trucks.map((truck) => `<div class="truck" data-truck="${esc(truck.name)}">` +
+    `<h3><span>${esc(truck.name)} <span class="t-lost bad"></span></span><span class="t-clock"></span></h3>` +
+    `<div class="t-stale stale"></div>` +
+    truck.winches.map((w) => `<div class="winch" data-pair="${esc(w.pair)}"><b>${esc(w.winch)}</b>` +
+      `<div class="tension"><div class="window"></div><div class="value"></div><span class="w-label"></span></div>` +
+      `<div class="detail"><span class="w-state"></span><span class="w-homed bad"></span>` +
+      `<span class="w-length"></span> <span class="w-fault bad"></span></div></div>`).join("") +
+    `<div class="t-faults bad"></div></div>`).join("") || `<span class="bad">no trucks reported</span>`;
+}
+
 function drawTrucks(trucks) {
-  const html = trucks.map((truck) => {
-    const head = `<h3><span>${esc(truck.name)} ${truck.present ? "" : '<span class="bad">LOST</span>'}</span>` +
-      `<span class="${truck.clock_synchronised ? "good" : "bad"}">clock ${esc(truck.clock)}</span></h3>` +
-      (truck.stale ? `<div class="stale">telemetry STALE${truck.telemetry_age_s === null ? "" : ` (${fmt(truck.telemetry_age_s, 1)} s old)`}</div>` : "");
-    const winches = truck.winches.map((w) => {
-      let bar = "";
-      if (w.min_tension_n !== null) {
-        const top = Math.max(w.max_tension_n * 1.25, w.tension_n);
-        const pct = (v) => Math.max(0, Math.min(100, 100 * v / top));
-        bar = `<div class="window" style="left:${pct(w.min_tension_n)}%;width:${pct(w.max_tension_n) - pct(w.min_tension_n)}%"></div>` +
-          `<div class="value" style="left:${pct(w.tension_n)}%"></div>`;
+  const key = trucks.map((t) => t.name + ":" + t.winches.map((w) => w.winch).join(",")).join(";");
+  if (key !== truckKey) { truckKey = key; buildTrucks(trucks); }
+  const cards = $("truck-list").querySelectorAll(".truck");
+  trucks.forEach((truck, i) => {
+    const card = cards[i];
+    setText(card.querySelector(".t-lost"), truck.present ? "" : "LOST");
+    const clock = card.querySelector(".t-clock");
+    setText(clock, `clock ${truck.clock}`);
+    setClass(clock, "t-clock " + (truck.clock_synchronised ? "good" : "bad"));
+    setText(card.querySelector(".t-stale"), truck.stale ? `telemetry STALE` +
+      (truck.telemetry_age_s === null ? "" : ` (${fmt(truck.telemetry_age_s, 1)} s old)`) : "");
+    const rows = card.querySelectorAll(".winch");
+    truck.winches.forEach((w, j) => {
+      const row = rows[j];
+      const bar = row.querySelector(".tension");
+      setClass(bar, "tension " + w.tension_state);
+      const windowed = w.min_tension_n !== null;
+      const top = windowed ? Math.max(w.max_tension_n * 1.25, w.tension_n) : 1;
+      const pct = (v) => `${Math.max(0, Math.min(100, 100 * v / top)).toFixed(1)}%`;
+      const band = row.querySelector(".window"), value = row.querySelector(".value");
+      setStyle(band, "display", windowed ? "" : "none");
+      setStyle(value, "display", windowed ? "" : "none");
+      if (windowed) {
+        setStyle(band, "left", pct(w.min_tension_n));
+        setStyle(band, "width", `${(100 * (w.max_tension_n - w.min_tension_n) / top).toFixed(1)}%`);
+        setStyle(value, "left", pct(w.tension_n));
       }
-      return `<div class="winch" data-pair="${esc(w.pair)}"><b>${esc(w.winch)}</b>` +
-        `<div class="tension ${w.tension_state}">${bar}<span>${fmt(w.tension_n, 0)} N` +
-        (w.min_tension_n !== null ? ` (${fmt(w.min_tension_n, 0)}-${fmt(w.max_tension_n, 0)})` : "") + `</span></div>` +
-        `<div class="detail">${esc(w.drive_state)}, ${esc(w.mode)}${w.homed ? "" : ', <span class="bad">not homed</span>'}` +
-        `${w.length_m === null ? "" : `, ${fmt(w.length_m, 2)} m`}` +
-        `${w.fault ? ` <span class="bad">FAULT ${esc(w.fault)}</span>` : ""}</div></div>`;
-    }).join("");
-    const faults = truck.faults.map((f) => `<div class="bad">${esc(f)}</div>`).join("");
-    return `<div class="truck" data-truck="${esc(truck.name)}">${head}${winches}${faults}</div>`;
-  }).join("");
-  text($("truck-list"), html || `<span class="bad">no trucks reported</span>`);
+      setText(row.querySelector(".w-label"), `${fmt(w.tension_n, 0)} N` +
+        (windowed ? ` (${fmt(w.min_tension_n, 0)}-${fmt(w.max_tension_n, 0)})` : ""));
+      setText(row.querySelector(".w-state"), `${w.drive_state}, ${w.mode}`);
+      setText(row.querySelector(".w-homed"), w.homed ? "" : ", not homed");
+      setText(row.querySelector(".w-length"), w.length_m === null ? "" : `, ${fmt(w.length_m, 2)} m`);
+      setText(row.querySelector(".w-fault"), w.fault ? `FAULT ${w.fault}` : "");
+    });
+    setText(card.querySelector(".t-faults"), truck.faults.join("\n"));
+  });
 }
 
 function drawMove(move) {
@@ -278,7 +313,12 @@ function frame(now) {
   stats.lastFrame = now;
   if (latest !== drawn && latest !== null) {
     drawn = latest;
-    draw(latest);
+    const began = performance.now();
+    const panels = began - lastPanel >= PANEL_MS;
+    if (panels) lastPanel = began;
+    draw(latest, panels);
+    stats.draws.push(performance.now() - began);
+    if (stats.draws.length > 5000) stats.draws.shift();
     if (latest.estimate && latest.estimate.sent_s !== null) {
       stats.received.push([performance.timeOrigin + performance.now(), latest.estimate.sent_s]);
       if (stats.received.length > 5000) stats.received.shift();
