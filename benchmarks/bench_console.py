@@ -15,7 +15,9 @@ alarms). Three trucks: the paper's example, the platform flying back and forth b
 - frame time: the intervals between the page's animation frames while it draws the live state (p50 / p95;
   goal p95 < 33 ms), and the page's own work per state drawn (its share of a frame);
 - e-stop latency from the CLI (the request ``rdcr estop`` sends, from this process) to the last truck's agent
-  logging its latch (1 ms log resolution), interleaved with and without the console page open.
+  logging its latch (1 ms log resolution), interleaved: no console at all, and the console with its page open
+  (each e-stop 3 s after the console started or stopped);
+- the CPU the console process and Chromium take meanwhile (a share of one core).
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from benchmarks.bench_fleet import first_after_s, log_times_s
+from benchmarks.bench_fleet import first_after_s, log_times_s, process_cpu_s
 from benchmarks.common import write_results
 from coordinator.client import CoordinatorClient
 from firmware_host import wire as p
@@ -46,6 +48,7 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 CHROMIUM = "/usr/bin/chromium"
 START_M = (0.0, 0.0, 3.0)
 TARGETS_M = ((4.0, 2.0, 3.5), (-4.0, -2.0, 2.5))
+SETTLE_S = 3.0  # a console's start (its page loading, its first workspace) is over by then
 GOALS = {"state_age_p99_ms": 100.0, "frame_p95_ms": 33.0}
 SQUARE_TRUCKS_M = {"t1": (-25.0, -25.0), "t2": (25.0, -25.0), "t3": (25.0, 25.0), "t4": (-25.0, 25.0)}
 
@@ -66,6 +69,34 @@ def four_truck_files(workdir: Path) -> tuple[Path, Path, list[Path]]:
     trucks.append(workdir / "truck-t4.toml")
     trucks[3].write_text(tomli_w.dumps(t4))
     return EXAMPLES / "square-4pair.toml", site_path, trucks
+
+
+def _browser_pids() -> list[int]:
+    """Playwright's driver, a child of this process, and everything below it: the browser (Linux ``/proc``)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    todo = [pid for pid in children.get(os.getpid(), [])
+            if b"playwright" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    found = list(todo)
+    while todo:
+        found.extend(below := children.get(todo.pop(), []))
+        todo.extend(below)
+    return found
+
+
+def _cpu_s(pids: list[int]) -> float:
+    total = 0.0
+    for pid in pids:
+        try:
+            total += process_cpu_s(pid)
+        except (OSError, IndexError):  # ended meanwhile
+            continue
+    return total
 
 
 def _stats_ms(values_s: list[float], percentile: float) -> dict[str, float | int | None]:
@@ -136,7 +167,9 @@ def fly(client: CoordinatorClient, seconds: float) -> int:
 
 
 def estop_latency_s(fleet: HilFleet, client: CoordinatorClient) -> float | None:
-    """``rdcr estop``'s request -> the last truck's agent logging its latch; then reset."""
+    """``rdcr estop``'s request, ``SETTLE_S`` after the last change (a console started or stopped) -> the last
+    truck's agent logging its latch; then reset."""
+    time.sleep(SETTLE_S)
     event_s = time.time()
     client.request(p.EStopRequest(reason="bench console"))
     latched = []
@@ -175,20 +208,27 @@ def run(trucks: int, seconds: float, estops: int) -> dict[str, Any]:
                 console.open(browser)
                 console.page.evaluate("for (const k of ['frames', 'draws', 'received']) "
                                       "window.consoleStats[k].length = 0")
+                browser_pids = _browser_pids()
+                cpu_before_s = {"console": _cpu_s([console.process.pid]), "chromium": _cpu_s(browser_pids)}
+                began_s = time.monotonic()
                 if trucks == 4:
                     moves = 0
                     console.page.wait_for_timeout(seconds * 1e3)
                 else:
                     moves = fly(client, seconds)
+                wall_s = time.monotonic() - began_s
+                cpu_share = {"console": (_cpu_s([console.process.pid]) - cpu_before_s["console"]) / wall_s,
+                             "chromium": (_cpu_s(browser_pids) - cpu_before_s["chromium"]) / wall_s}
                 stats = console.page.evaluate("window.consoleStats")
                 ages = [wall_ms / 1e3 - sent_s for wall_ms, sent_s in stats["received"]]
                 frames = [interval / 1e3 for interval in stats["frames"]]
                 draws = [duration / 1e3 for duration in stats["draws"]]
                 with_console, without = [], []
                 for trial in range(2 * estops):  # interleaved: both see the same load
-                    if trial % 2 == 0:
-                        console.close()
+                    if trial % 2 == 0:  # no console at all
+                        console.stop()
                     else:
+                        console = ConsoleRun(fleet, robot_path, site_path, workdir)
                         console.open(browser)
                     (without if trial % 2 == 0 else with_console).append(estop_latency_s(fleet, client))
             finally:
@@ -198,7 +238,7 @@ def run(trucks: int, seconds: float, estops: int) -> dict[str, Any]:
     return {
         "trucks": len(truck_paths), "seconds": seconds, "moves_done": moves, "workdir": str(workdir),
         "state_age": _stats_ms(ages, 99), "frame_time": _stats_ms(frames, 95), "draw_time": _stats_ms(draws, 95),
-        "load_average": os.getloadavg(),
+        "load_average": os.getloadavg(), "cpu_share_of_a_core": cpu_share,
         "estop_without_console": _stats_ms([v for v in without if v is not None], 99),
         "estop_with_console": _stats_ms([v for v in with_console if v is not None], 99),
         "estop_missed": sum(v is None for v in without + with_console),
@@ -221,6 +261,9 @@ def format_report(report: dict[str, Any]) -> str:
             met = "  met" if stats[tail] < float(goal.split()[1]) else "  NOT MET"
         lines.append(f"{name:<50}{stats['n']:>6}{fmt(stats['p50_ms']):>9}{tail[1:-3]:>6}{fmt(stats[tail]):>9}"
                      f"{fmt(stats['max_ms']):>9}  {goal}{met}")
+    share = report["cpu_share_of_a_core"]
+    lines.append(f"CPU while the page is open: rdcr console {share['console'] * 100:.0f} %, Chromium "
+                 f"{share['chromium'] * 100:.0f} % of a core")
     lines.append(f"{report['trucks']} trucks, {report['moves_done']} moves in {report['seconds']:g} s, "
                  f"{report['estop_missed']} e-stop(s) not seen on every truck; load average "
                  f"{', '.join(f'{v:.1f}' for v in report['load_average'])} on {os.cpu_count()} cores; "

@@ -31,16 +31,22 @@ function el(tag, attrs, parent) {
 const pt = (p) => `${p[0]},${-p[1]}`;   // site metres (y north) to SVG (y down)
 const ring = (points) => points.map(pt).join(" ");
 const fmt = (v, d = 2) => (v === null || v === undefined ? "-" : Number(v).toFixed(d));
+function setText(node, value) { if (node.textContent !== value) node.textContent = value; }
+function setClass(node, value) { if (node.getAttribute("class") !== value) node.setAttribute("class", value); }
+function setStyle(node, property, value) { if (node.style[property] !== value) node.style[property] = value; }
+function setAttr(node, name, value) {
+  const text = String(value);
+  if (node.getAttribute(name) !== text) node.setAttribute(name, text);
+}
 function text(parent, html) { if (parent.innerHTML !== html) parent.innerHTML = html; }
 function esc(s) { return String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c])); }
 
 // --- the link ---------------------------------------------------------------------------------
 function setLink(up, words, stale = false) {
   const link = $("link");
-  link.className = "link " + (up ? (stale ? "stale" : "up") : "down");
-  link.textContent = words;
-  $("estop").disabled = !up;
-  $("stop").disabled = !up;
+  setClass(link, "link " + (up ? (stale ? "stale" : "up") : "down"));
+  setText(link, words);
+  for (const id of ["estop", "stop"]) if ($(id).disabled === up) $(id).disabled = !up;
 }
 
 function connect() {
@@ -162,15 +168,17 @@ function draw(state, panels) {
   const pairs = new Map();
   for (const truck of state.trucks) for (const w of truck.winches) pairs.set(w.pair, w);
   const platform = $("platform");
-  platform.setAttribute("class", estimate && !estimate.stale ? "" : "stale");
-  platform.style.display = estimate ? "" : "none";
+  setClass(platform, estimate && !estimate.stale ? "" : "stale");
+  setStyle(platform, "display", estimate ? "" : "none");
   if (estimate && scene) {
-    const [x, y, z] = estimate.position_m;
+    // Drawn to the centimetre: a platform at rest changes nothing on the page.
+    const [x, y, z] = estimate.position_m.map((v) => Math.round(v * 100) / 100);
     const ee = $("ee");
-    ee.setAttribute("cx", x); ee.setAttribute("cy", -y);
-    ee.dataset.xM = x; ee.dataset.yM = y; ee.dataset.zM = z;
+    setAttr(ee, "cx", x); setAttr(ee, "cy", -y);
+    setAttr(ee, "data-x-m", estimate.position_m[0]); setAttr(ee, "data-y-m", estimate.position_m[1]);
+    setAttr(ee, "data-z-m", estimate.position_m[2]);
     const corners = scene.attachments_m.flat().map((a) => [x + a[0], y + a[1]]);
-    $("ee-shape").setAttribute("points", ring(corners));
+    setAttr($("ee-shape"), "points", ring(corners));
     const last = path[path.length - 1];
     if (!last || Math.hypot(last[0] - x, last[1] - y) > 0.02) {
       path.push([x, y]);
@@ -184,9 +192,9 @@ function draw(state, panels) {
       for (let i = 0; i < 2; i++) {
         const line = $("cables").querySelector(`line[data-pair="${key}"][data-i="${i}"]`);
         const a = scene.attachments_m[k][i];
-        line.setAttribute("x1", pair.pulleys_m[i][0]); line.setAttribute("y1", -pair.pulleys_m[i][1]);
-        line.setAttribute("x2", x + a[0]); line.setAttribute("y2", -(y + a[1]));
-        line.setAttribute("class", "cable " + (w ? w.tension_state : ""));
+        setAttr(line, "x1", pair.pulleys_m[i][0]); setAttr(line, "y1", -pair.pulleys_m[i][1]);
+        setAttr(line, "x2", x + a[0]); setAttr(line, "y2", -(y + a[1]));
+        setClass(line, "cable " + (w ? w.tension_state : ""));
       }
     });
     text($("position"), `x <b>${fmt(x)}</b> y <b>${fmt(y)}</b> z <b>${fmt(z)}</b> m, ` +
@@ -196,7 +204,7 @@ function draw(state, panels) {
   }
   for (const truck of state.trucks) {
     const g = $("trucks").querySelector(`g[data-truck="${truck.name}"]`);
-    if (g) g.setAttribute("class", "truck" + (truck.present ? "" : " lost"));
+    if (g) setClass(g, "truck" + (truck.present ? "" : " lost"));
   }
   if (!panels) return;
   drawTrucks(state.trucks);
@@ -213,9 +221,6 @@ function draw(state, panels) {
 // The trucks panel: built once per set of trucks and winches, then only what changed is written.
 let truckKey = null;
 
-function setText(node, value) { if (node.textContent !== value) node.textContent = value; }
-function setClass(node, value) { if (node.getAttribute("class") !== value) node.setAttribute("class", value); }
-function setStyle(node, property, value) { if (node.style[property] !== value) node.style[property] = value; }
 
 function buildTrucks(trucks) {
   const list = $("truck-list");
@@ -269,11 +274,11 @@ function drawTrucks(trucks) {
 }
 
 function drawMove(move) {
-  if (!move) { text($("move"), "none"); $("move-bar").style.width = "0"; return; }
+  if (!move) { text($("move"), "none"); setStyle($("move-bar"), "width", "0px"); return; }
   const eta = move.eta_s === null ? "" : `, ${fmt(move.eta_s, 0)} s to go`;
   text($("move"), `${esc(move.move_id)} <b>${esc(move.state)}</b>: ${fmt(move.progress * 100, 0)} % of ` +
     `${fmt(move.duration_s, 1)} s${eta}${move.reason ? ` (${esc(move.reason)})` : ""}`);
-  $("move-bar").style.width = `${Math.max(0, Math.min(100, move.progress * 100))}%`;
+  setStyle($("move-bar"), "width", `${Math.max(0, Math.min(100, move.progress * 100)).toFixed(1)}%`);
 }
 
 function drawAlarms(alarms) {
