@@ -130,6 +130,7 @@ function setScene(s) {
     }
   }
   path = [];
+  $("path").setAttribute("points", "");
 }
 
 function polygons(group, list, cls) {
@@ -180,10 +181,13 @@ function draw(state, panels) {
     const corners = scene.attachments_m.flat().map((a) => [x + a[0], y + a[1]]);
     setAttr($("ee-shape"), "points", ring(corners));
     const last = path[path.length - 1];
-    if (!last || Math.hypot(last[0] - x, last[1] - y) > 0.02) {
+    if (!last || Math.hypot(last[0] - x, last[1] - y) > 0.02) {  // the path's points edited, not re-parsed
+      const points = $("path").points;
       path.push([x, y]);
-      if (path.length > PATH_POINTS) path.shift();
-      $("path").setAttribute("points", ring(path));
+      const point = $("site").createSVGPoint();
+      point.x = x; point.y = -y;
+      points.appendItem(point);
+      if (path.length > PATH_POINTS) { path.shift(); points.removeItem(0); }
     }
     scene.pairs.forEach((key, k) => {
       const truck = scene.trucks.find((t) => t.pairs.some((p) => p.pair === key));
