@@ -30,8 +30,8 @@ pytestmark = pytest.mark.hil
 
 RDCR = str(Path(sys.executable).parent / "rdcr")
 SCAN_Z_M = 7.5
-SCAN_SPEED_MPS = 1.0  # the coordinator's limit and the scan's speed
-SCAN_OVERLAP = 0.15  # three passes: the whole search area in about 70 s
+SCAN_SPEED_MPS = 0.7  # the coordinator's limit and the scan's speed (1 m/s: a stall trips more often)
+SCAN_OVERLAP = 0.15  # three passes: the whole search area in about 95 s
 SCAN_ATTEMPTS = 3
 START_ATTEMPTS = 5
 # The platform follows its plan within centimetres (path deviation): this far beyond the area's edge counts as

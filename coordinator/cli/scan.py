@@ -37,6 +37,8 @@ if TYPE_CHECKING:
     from coordinator.search.coverage import CoveragePlan
 
 _FRACTION = limits.Range(0.0, 1.0, "")
+# Frames the coordinator records per footprint advance (scan_capture).
+KEY_FRAMES_PER_ADVANCE = 4
 # How many uncovered parts the text lists (the JSON has them all).
 _LISTED_PARTS = 8
 
@@ -203,9 +205,12 @@ def _scan(args: argparse.Namespace) -> CommandResult:
 
 def scan_capture(plan: CoveragePlan) -> p.ScanCapture:
     """The path request's capture for ``plan``: the coordinator records the camera's footprint in the site map
-    while the scan flies, a frame each time the ground has moved the footprint's shorter side less the overlap
-    (the key frames a mosaic keeps; the camera takes many more)."""
-    return p.ScanCapture(plan.camera, min(plan.footprint_m) * (1.0 - plan.overlap), plan.ground_z_m)
+    while the scan flies, a frame each time the platform has moved a quarter of the footprint's shorter side
+    less the overlap (the camera takes many more). Sparser frames' union is a sawtooth that misses strips of
+    the band the footprint sweeps: at a quarter it covers what the plan counts, within 0.1 % of the area on
+    the example site (one frame per side less overlap missed 2.5 %)."""
+    return p.ScanCapture(plan.camera, min(plan.footprint_m) * (1.0 - plan.overlap) / KEY_FRAMES_PER_ADVANCE,
+                         plan.ground_z_m)
 
 
 def _truck_limits(status: dict[str, Any]) -> dict[str, p.WinchLimits]:
