@@ -214,6 +214,7 @@ def _rope_points(true_robot: Robot, seed: int) -> Measurements:
     return Measurements(tuple(points), true_robot.name)
 
 
+@pytest.mark.slow
 def test_ground_calibration_fits_a_steel_ropes_linear_mass_within_its_sigma() -> None:
     """A steel rope 5 % heavier and 10 % softer than its datasheet: its sag shows its weight, which the fit finds
     to within a percent (and three reported sigmas); its stretch these readings determine to +-10 % only, so its
@@ -238,6 +239,7 @@ def test_ground_calibration_fits_a_steel_ropes_linear_mass_within_its_sigma() ->
     assert fitted_error_m < nominal_error_m
 
 
+@pytest.mark.slow
 def test_fitting_the_rope_needs_a_rope_and_fits_only_what_the_readings_show() -> None:
     ideal = parse_robot(example_data("paper-triangle"), "ideal")
     robot = _robot("dyneema-sk78-4.8mm")

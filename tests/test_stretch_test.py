@@ -48,6 +48,7 @@ def _readings(robot: Robot, true_rope: Rope, seed: int = 0) -> list[StretchReadi
     return readings
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("rope", ["steel-6x19-6.4mm", "dyneema-sk78-4.8mm"])
 @pytest.mark.parametrize(("stiffness", "mass"), [(0.9, 1.05), (1.1, 0.95)])
