@@ -32,7 +32,9 @@ plant's log (the physical truth), never from the estimate:
   each agent's control cycle since its start (cycles, missed, worst stall: its last status line);
 - cost: the CPU time of the world process per plant step (its drive hosts included) and of each agent
   per control cycle, over the trials, with each process's share of one core;
-- tensions: the lowest and the peak pair tension at the pulleys over each trial (the plant's truth).
+- tensions: the lowest and the peak pair tension at the pulleys over each trial (the plant's truth);
+- residual motion: how far the platform still strays from where it comes to rest, from 2 s after its drums
+  stopped (``PlantRecords.residual_motion_m``): the swing a stop leaves.
 
 The plant is the quasi-static one unless ``--plant dynamic`` (``hil.physics.dynamic_plant``, its true rope
 the robot file's with EA and linear mass scaled by ``--rope-stiffness-factor`` and ``--rope-mass-factor``),
@@ -143,6 +145,7 @@ class Trial:
     worst_plant_gap_s: float
     worst_freeze_s: float  # the longest a moving cable stood still (its drive got no setpoint)
     tension_range_n: tuple[float, float]  # the lowest and the peak pair tension at the pulleys
+    residual_motion_m: float | None  # the platform's motion 2 s after the drums stopped (PlantRecords)
     deviation_m: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))  # every plant step's
     latency_s: float | None = None  # event -> every truck's winch decelerating
     truck_latency_s: list[float | None] = field(default_factory=list)
@@ -154,6 +157,7 @@ class Trial:
                 "plan_round_trip_ms": self.plan_round_trip_s * 1e3, "plan_ms": self.plan_s * 1e3,
                 "worst_plant_gap_ms": self.worst_plant_gap_s * 1e3, "worst_freeze_ms": self.worst_freeze_s * 1e3,
                 "lowest_tension_n": self.tension_range_n[0], "peak_tension_n": self.tension_range_n[1],
+                "residual_motion_mm": None if self.residual_motion_m is None else self.residual_motion_m * 1e3,
                 "latency_ms": None if self.latency_s is None else self.latency_s * 1e3,
                 "truck_latency_ms": [None if v is None else v * 1e3 for v in self.truck_latency_s],
                 "state": self.state, "reason": self.reason}
@@ -258,8 +262,8 @@ class FleetBench:
         distances_m = distance_to_polyline(records.position_m, segment)
         tensions = (float(records.tension_n.min()), float(records.tension_n.max()))
         result = Trial(kind, speed_mps, Deviation.of(distances_m), round_trip_s, reply.data["plan_s"],
-                       records.worst_gap_s(), records.worst_freeze_s(), tensions, distances_m, state=state,
-                       reason=reason)
+                       records.worst_gap_s(), records.worst_freeze_s(), tensions, records.residual_motion_m(),
+                       distances_m, state=state, reason=reason)
         if event_s is not None and latency is not None:
             result.latency_s, result.truck_latency_s = latency(event_s)
         if recover is not None:
@@ -396,14 +400,15 @@ def format_report(report: dict[str, Any]) -> str:
     lines = [f"fleet HIL: 3 trucks, control cycle {report['cycle_hz']:g} Hz, {report['plant']} plant "
              f"{report['plant_hz']:g} Hz, {report['wall_s']:.0f} s", "",
              f"{'phase':<28}{'n':>3}{'RMS mm':>9}{'p99 mm':>9}{'max mm':>9}{'latency ms p50/max':>22}"
-             f"{'plant gap ms':>14}{'freeze ms':>11}{'pair N low/peak':>17}  state"]
+             f"{'plant gap ms':>14}{'freeze ms':>11}{'pair N low/peak':>17}{'residual mm':>13}  state"]
     for trial in report["trials"]:
         latency = "-" if trial["latency_ms"] is None else f"{trial['latency_ms']:.1f}"
         tensions = f"{trial['lowest_tension_n']:.0f}/{trial['peak_tension_n']:.0f}"
+        residual = "-" if trial["residual_motion_mm"] is None else f"{trial['residual_motion_mm']:.1f}"
         lines.append(f"{trial['kind'] + ' @' + format(trial['speed_mps'], 'g') + ' m/s':<28}{1:>3}"
                      f"{trial['rms_mm']:>9.2f}{trial['p99_mm']:>9.2f}{trial['max_mm']:>9.2f}{latency:>22}"
                      f"{trial['worst_plant_gap_ms']:>14.1f}{trial['worst_freeze_ms']:>11.1f}{tensions:>17}"
-                     f"  {trial['state']}")
+                     f"{residual:>13}  {trial['state']}")
     lines.append("")
     for name, value in report["summary"].items():
         lines.append(f"{name}: {json.dumps(value)}")

@@ -64,6 +64,19 @@ class PlantRecords:
         """The longest time between two plant steps (a world-process stall)."""
         return float(np.max(np.diff(self.t_s))) if len(self) > 1 else 0.0
 
+    def residual_motion_m(self, after_s: float = 2.0, still_m: float = 1e-6) -> float | None:
+        """How far the platform still strays from where it ends up, from ``after_s`` after its drums last moved
+        (more than ``still_m`` in a step) to the end of the records: the residual motion after a stop. None when
+        the records end before that (or the drums never stop)."""
+        if len(self) < 2:
+            return None
+        moved = np.flatnonzero(np.any(np.abs(np.diff(self.lengths_m, axis=0)) > still_m, axis=1))
+        stopped_s = self.t_s[moved[-1] + 1] if len(moved) else self.t_s[0]
+        later = self.t_s >= stopped_s + after_s
+        if not np.any(later) or (moved.size and moved[-1] + 1 >= len(self) - 1):
+            return None
+        return float(np.max(np.linalg.norm(self.position_m[later] - self.position_m[-1], axis=1)))
+
     def worst_freeze_s(self, moving_m: float = 1e-4) -> float:
         """The longest time a moving cable stood still while the plant stepped on: its drive got no new
         setpoint (a stall of its agent or of the transport between them). A cable counts as moving when it
