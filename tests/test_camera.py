@@ -165,3 +165,24 @@ def test_the_robot_file_refuses_duplicate_or_malformed_camera_tables() -> None:
     with pytest.raises(InputError, match=r"robot.toml: camera: expected \[\[camera\]\] tables"):
         parse_robot(data, source="robot.toml")
     assert load_robot(EXAMPLES / "square-4pair.toml").cameras == ()  # a robot file without cameras
+
+
+@pytest.mark.timeout(30)
+def test_projection_is_browns_model_and_rays_invert_it() -> None:
+    camera = _camera(radial_distortion=[-0.08, 0.01], yaw_deg=30.0, mounting_offset_m=[0.2, -0.1, -0.5])
+    slopes = np.array([[0.0, 0.0], [0.3, -0.2], [-0.5, 0.35]])
+    assert np.allclose(camera.pixels_of_slopes(slopes), _distorted(camera, slopes) + camera.principal_point_px)
+    assert np.allclose(camera.principal_point_px, [1999.5, 1499.5])
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(0.02), -math.sin(0.02)], [0.0, math.sin(0.02), math.cos(0.02)]])
+    pixels = np.array([[0.0, 0.0], [1234.5, 2100.25], [3999.0, 2999.0]])
+    control_point = np.array([1.0, 2.0, 7.5])
+    for attitude in (None, tilt):
+        centre = camera.optical_centre_m(control_point, attitude)
+        rays = camera.rays_m(pixels, attitude)
+        ground = centre + rays * (-centre[2] / rays[:, 2])[:, None]
+        assert np.allclose(camera.project_m(ground, control_point, attitude), pixels, atol=1e-4)
+    # at no yaw the image is a map: east to the right, north up
+    level = _camera()
+    east, north = level.project_m(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), np.array([0.0, 0.0, 5.5]))
+    assert east[0] > level.principal_point_px[0] and north[1] < level.principal_point_px[1]
+    assert np.isnan(level.project_m(np.array([[0.0, 0.0, 9.0]]), np.array([0.0, 0.0, 5.5]))).all()

@@ -145,6 +145,66 @@ class Camera:
         tops = self._undistort(np.column_stack([along * half_x, np.full_like(along, half_y)]))
         return float(np.min(sides[:, 0])), float(np.min(tops[:, 1]))
 
+    # -------------------------------------------------------------------------------- projection
+
+    @property
+    def principal_point_px(self) -> np.ndarray:
+        """The image centre in pixel coordinates (u along the width, v down the rows, the first pixel's centre at
+        0, 0)."""
+        return 0.5 * (np.asarray(self.resolution_px, dtype=float) - 1.0)
+
+    def image_axes(self, attitude: np.ndarray | None = None) -> np.ndarray:
+        """Rows: the image's width axis (u), its row axis (v, down the image) and the optical axis, unit vectors in
+        the site frame with the platform turned by the rotation matrix ``attitude`` (platform to site; level, its
+        axes the site's, when None). On a level platform the optical axis points straight down and u is the
+        platform's x turned by ``yaw_deg``: at no yaw the image is a map (east to the right, north up)."""
+        yaw = math.radians(self.yaw_deg)
+        width = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        optical = np.array([0.0, 0.0, -1.0])
+        axes = np.array([width, np.cross(optical, width), optical])
+        return axes if attitude is None else axes @ np.asarray(attitude, dtype=float).T
+
+    def pixels_of_slopes(self, slopes: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (..., 2) of rays given as undistorted normalised slopes (..., 2) along the image axes:
+        the pinhole with the lens's radial distortion."""
+        slopes = np.asarray(slopes, dtype=float)
+        scale = self._scale(np.hypot(slopes[..., 0], slopes[..., 1]))
+        return self.focal_length_px * slopes * scale[..., None] + self.principal_point_px
+
+    def slopes_of_pixels(self, pixels_px: np.ndarray) -> np.ndarray:
+        """The undistorted normalised slopes (..., 2) of pixel coordinates (..., 2) on the sensor (the inverse of
+        ``pixels_of_slopes``)."""
+        distorted = (np.asarray(pixels_px, dtype=float) - self.principal_point_px) / self.focal_length_px
+        return self._undistort(distorted.reshape(-1, 2)).reshape(distorted.shape)
+
+    def optical_centre_m(self, control_point_m: np.ndarray, attitude: np.ndarray | None = None) -> np.ndarray:
+        """The optical centre (3,) in the site frame with the control point at ``control_point_m`` and the
+        platform turned by the rotation matrix ``attitude`` (platform to site; level when None)."""
+        offset = np.asarray(self.mounting_offset_m, dtype=float)
+        return np.asarray(control_point_m, dtype=float) + (offset if attitude is None else attitude @ offset)
+
+    def project_m(self, points_m: np.ndarray, control_point_m: np.ndarray,
+                  attitude: np.ndarray | None = None) -> np.ndarray:
+        """Pixel coordinates (..., 2) where site-frame points (..., 3) land on the image, NaN for points not in
+        front of the camera (the sensor's bounds are not checked)."""
+        axes = self.image_axes(attitude)
+        relative = np.asarray(points_m, dtype=float) - self.optical_centre_m(control_point_m, attitude)
+        in_camera = relative @ axes.T
+        depth = in_camera[..., 2]
+        depth = np.where(depth > 0.0, depth, np.nan)
+        return self.pixels_of_slopes(in_camera[..., :2] / depth[..., None])
+
+    def rays_m(self, pixels_px: np.ndarray, attitude: np.ndarray | None = None) -> np.ndarray:
+        """The directions (..., 3) in the site frame of the rays through pixel coordinates (..., 2), scaled to a
+        unit distance along the optical axis."""
+        return self.rays_of_slopes(self.slopes_of_pixels(pixels_px), attitude)
+
+    def rays_of_slopes(self, slopes: np.ndarray, attitude: np.ndarray | None = None) -> np.ndarray:
+        """The directions (..., 3) in the site frame of rays of undistorted normalised slopes (..., 2), scaled to a
+        unit distance along the optical axis."""
+        axes = self.image_axes(attitude)
+        return slopes[..., :1] * axes[0] + slopes[..., 1:] * axes[1] + axes[2]
+
     # -------------------------------------------------------------------------------- on the ground
 
     def optical_centre_height_m(self, control_point_z_m: float, ground_z_m: float = 0.0) -> float:
