@@ -16,6 +16,11 @@ A site file (TOML) anchors every RDCR coordinate at a disaster site::
     [outline]                      # optional: the site's edge (polygon_m or geojson, as the search area);
     polygon_m = [[-30.0, -20.0], [30.0, -20.0], [0.0, 35.0]]   # it must contain the search area
 
+    [ground_image]                 # optional: what the ground looks like (the HIL's camera renders it)
+    path = "ground.jpg"            # relative to the site file: a PNG/JPEG, or a GeoTIFF (its own georeference)
+    extent_m = [-25.0, -15.0, 25.0, 30.0]  # x_min, y_min, x_max, y_max of a PNG/JPEG (not of a GeoTIFF)
+    # height_map = "heights.tif"   # optional: one band of heights in metres (site z), placed like the image
+
     [[truck]]
     name = "t1"
     position_m = [-25.0, -14.43, 0.0]   # optional: where it is parked (pole base)
@@ -38,6 +43,7 @@ import numpy as np
 from coordinator.errors import InputError, Refusal
 from coordinator.model import limits, validate
 from coordinator.model.geodesy import LocalFrame
+from coordinator.model.ground_image import GroundRaster, describe_raster, read_raster
 from coordinator.model.polygons import (
     EDGE_TOLERANCE_M,
     as_polygon,
@@ -65,6 +71,26 @@ class Truck:
 
 
 @dataclass(frozen=True)
+class GroundImage:
+    """The site file's ``[ground_image]``: an image of the ground and, optionally, its height map."""
+
+    path: Path
+    extent_m: tuple[float, float, float, float] | None  # x_min, y_min, x_max, y_max; None for a GeoTIFF
+    height_map: Path | None = None
+
+    def load(self, frame: LocalFrame) -> GroundRaster:
+        """The image on the site frame (InputError when it cannot be read)."""
+        return read_raster(self.path, self.extent_m, frame, "ground_image.path")
+
+    def load_heights(self, frame: LocalFrame) -> GroundRaster | None:
+        """The height map on the site frame, None without one."""
+        if self.height_map is None:
+            return None
+        heights = read_raster(self.height_map, self.extent_m, frame, "ground_image.height_map")
+        return GroundRaster(heights.pixels.astype(np.float32), heights.extent_m, heights.source)
+
+
+@dataclass(frozen=True)
 class Site:
     """A validated site description."""
 
@@ -75,6 +101,7 @@ class Site:
     search_area_source: str = "polygon_m"  # or the GeoJSON file it was read from
     given_outline_m: np.ndarray | None = None  # (k, 2) CCW: the file's [outline], if it has one
     outline_source: str = DERIVED_OUTLINE  # or where the file gave it
+    ground_image: GroundImage | None = None
     source: str = field(default="<memory>", compare=False)
 
     @property
@@ -245,6 +272,60 @@ def _check_outline(outline_m: np.ndarray, search_area_m: np.ndarray, source: str
                          "search area)")
 
 
+# The smallest side of a ground image's extent (a typing mistake below it).
+MIN_GROUND_IMAGE_SIDE_M = 0.1
+
+
+def _raster_path(value: Any, source: str, context: str, base_dir: Path | None) -> Path:
+    if not isinstance(value, str) or not value:
+        raise InputError(f"{source}: {context}: expected a file name, got {value!r}")
+    path = Path(value)
+    return path if path.is_absolute() or base_dir is None else base_dir / path
+
+
+def _parse_extent(value: Any, source: str, search_area_m: np.ndarray) -> tuple[float, float, float, float]:
+    context = "ground_image.extent_m"
+    if not isinstance(value, list | tuple) or len(value) != 4:
+        raise InputError(f"{source}: {context}: expected [x_min, y_min, x_max, y_max] in site metres, got {value!r}")
+    x_min, y_min, x_max, y_max = (validate.number(v, source, f"{context}[{k}]", limits.COORDINATE_M)
+                                  for k, v in enumerate(value))
+    if x_max - x_min < MIN_GROUND_IMAGE_SIDE_M or y_max - y_min < MIN_GROUND_IMAGE_SIDE_M:
+        raise InputError(f"{source}: {context}: [{x_min:g}, {y_min:g}, {x_max:g}, {y_max:g}] must have x_max and "
+                         f"y_max at least {MIN_GROUND_IMAGE_SIDE_M:g} m above x_min and y_min")
+    corners = np.array([[x_min, y_min], [x_max, y_min], [x_max, y_max], [x_min, y_max]])
+    if not as_polygon(corners).intersects(as_polygon(search_area_m)):
+        raise InputError(f"{source}: {context}: [{x_min:g}, {y_min:g}, {x_max:g}, {y_max:g}] does not overlap the "
+                         "search area")
+    return x_min, y_min, x_max, y_max
+
+
+def _parse_ground_image(table: Any, source: str, base_dir: Path | None, search_area_m: np.ndarray) -> GroundImage:
+    """The ``[ground_image]`` table: its files readable as rasters, an extent exactly where one is needed."""
+    if not isinstance(table, Mapping):
+        raise InputError(f"{source}: [ground_image] must be a table")
+    unknown = set(table) - {"path", "extent_m", "height_map"}
+    if unknown:
+        raise InputError(f"{source}: ground_image: unknown field(s) {sorted(unknown)}")
+    if "path" not in table:
+        raise InputError(f"{source}: ground_image: missing field 'path'")
+    extent = _parse_extent(table["extent_m"], source, search_area_m) if "extent_m" in table else None
+    files = {"path": _raster_path(table["path"], source, "ground_image.path", base_dir)}
+    if "height_map" in table:
+        files["height_map"] = _raster_path(table["height_map"], source, "ground_image.height_map", base_dir)
+    for key, path in files.items():
+        try:
+            _, _, bands, georeferenced = describe_raster(path, f"ground_image.{key}")
+        except InputError as error:
+            raise InputError(f"{source}: {error}") from None
+        if georeferenced == (extent is not None):
+            need = ("is georeferenced: leave extent_m out (it is for images without a georeference)" if georeferenced
+                    else "has no georeference: give extent_m [x_min, y_min, x_max, y_max] in site metres")
+            raise InputError(f"{source}: ground_image.{key} {path} {need}")
+        if key == "height_map" and bands != 1:
+            raise InputError(f"{source}: ground_image.height_map {path}: expected one band of heights, got {bands}")
+    return GroundImage(files["path"], extent, files.get("height_map"))
+
+
 def _parse_truck(index: int, table: Any, source: str) -> Truck:
     context = f"truck {index + 1}"
     if not isinstance(table, Mapping):
@@ -268,7 +349,7 @@ def _parse_truck(index: int, table: Any, source: str) -> Truck:
 
 def parse_site(data: Mapping[str, Any], source: str = "<site>", base_dir: Path | None = None) -> Site:
     """Validate a site description given as parsed TOML; raise InputError naming the bad field."""
-    unknown = set(data) - {"name", "frame", "search_area", "outline", "truck"}
+    unknown = set(data) - {"name", "frame", "search_area", "outline", "ground_image", "truck"}
     if unknown:
         raise InputError(f"{source}: unknown top-level field(s) {sorted(unknown)}")
     if "name" not in data:
@@ -288,6 +369,9 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>", base_dir: Path |
         outline, outline_source = _parse_area(data["outline"], "outline", frame, source, base_dir, validate_polygon)
         _check_outline(outline, polygon, source)
         outline_source = f"the site file's [outline] ({outline_source})"
+    ground_image = None
+    if "ground_image" in data:
+        ground_image = _parse_ground_image(data["ground_image"], source, base_dir, polygon)
     truck_tables = data.get("truck")
     if not isinstance(truck_tables, list) or not truck_tables:
         raise InputError(f"{source}: a site needs at least one [[truck]] table")
@@ -297,7 +381,7 @@ def parse_site(data: Mapping[str, Any], source: str = "<site>", base_dir: Path |
         if truck_name in names[:index]:
             raise InputError(f"{source}: truck {index + 1}: duplicate truck name '{truck_name}'")
     return Site(name, frame, polygon, trucks, search_area_source=area_source, given_outline_m=outline,
-                outline_source=outline_source, source=source)
+                outline_source=outline_source, ground_image=ground_image, source=source)
 
 
 def load_site(path: str | Path) -> Site:
@@ -327,6 +411,13 @@ def site_to_dict(site: Site) -> dict[str, Any]:
     }
     if site.given_outline_m is not None:
         data["outline"] = {"polygon_m": site.given_outline_m.tolist()}
+    if site.ground_image is not None:  # its files by absolute path: the copy may be written elsewhere
+        image = site.ground_image
+        data["ground_image"] = {"path": str(image.path.resolve())}
+        if image.extent_m is not None:
+            data["ground_image"]["extent_m"] = list(image.extent_m)
+        if image.height_map is not None:
+            data["ground_image"]["height_map"] = str(image.height_map.resolve())
     data["truck"] = trucks
     return data
 
@@ -339,6 +430,8 @@ def save_site(site: Site, path: str | Path, *, overwrite: bool = False) -> Path:
 __all__ = [
     "DERIVED_OUTLINE",
     "MIN_AREA_M2",
+    "MIN_GROUND_IMAGE_SIDE_M",
+    "GroundImage",
     "Site",
     "Truck",
     "load_site",
