@@ -68,8 +68,8 @@ def _resample(source: GroundRaster, frame: LocalFrame, cols: int, rows: int,
         local = frame.to_local(latitude, longitude, np.full_like(latitude, frame.origin_height_m))
         return source.pixel_of(local[..., 0], local[..., 1])
 
-    map_x, map_y = interpolated_map(source_pixel, cols, rows)
-    return cv2.remap(source.pixels, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    source_map = np.ascontiguousarray(interpolated_map(source_pixel, cols, rows))
+    return cv2.remap(source.pixels, source_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def write_geotiff(mosaic: TiledMosaic, frame: LocalFrame, path: Path, crs: CRS | None = None) -> Path:

@@ -35,6 +35,7 @@ from coordinator.model.limits import Range
 RESOLUTION_M = Range(0.0005, 1.0, "m")
 MAX_CORRECTION_M = Range(0.0, 5.0, "m")
 CORRELATION = Range(0.0, 1.0, "")
+MAP_STEP = Range(1.0, 256.0, "px")
 # A frame timed more than this ahead of the caller's clock is dropped (as the site map's track points).
 FUTURE_SKEW_S = 5.0
 # The optical centre must be at least this high above the ground for a frame to be placed.
@@ -42,10 +43,10 @@ MIN_HEIGHT_M = 0.2
 # Registration needs the mosaic to have seen at least this share of the new frame's footprint.
 MIN_OVERLAP = 0.1
 # The registration window: at most this many mosaic pixels along each side (the overlap's middle).
-MAX_REGISTRATION_PX = 1024
+MAX_REGISTRATION_PX = 512
 # Samples along each image edge when the footprint's bounding box is found.
 _EDGE_SAMPLES = 17
-# Orthorectification maps are exact this many pixels apart over a height map (else MAP_STEP_PX).
+# Orthorectification maps are exact this many pixels apart over a height map (else MAP_STEP_PX), by default.
 _RELIEF_MAP_STEP_PX = 2
 _ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
 DROP_REASONS = ("unknown_camera", "bad_time", "future_time", "out_of_order", "bad_position", "corrupt_frame",
@@ -134,7 +135,7 @@ class Mapper:
     def __init__(self, directory: Path, cameras: tuple[Camera, ...], extent_m: tuple[float, float, float, float],
                  resolution_m: float, *, heights: GroundRaster | None = None, ground_z_m: float = 0.0,
                  channels: int = 3, max_correction_m: float = 0.05, min_correlation: float = 0.7,
-                 checkpoint_s: float = 2.0) -> None:
+                 checkpoint_s: float = 2.0, map_step_px: int | None = None) -> None:
         resolution = RESOLUTION_M.check(float(resolution_m), "mosaic resolution_m")
         for value in extent_m:
             limits.COORDINATE_M.check(float(value), "mosaic extent_m")
@@ -146,6 +147,8 @@ class Mapper:
         self.max_correction_m = MAX_CORRECTION_M.check(float(max_correction_m), "max_correction_m")
         self.min_correlation = CORRELATION.check(float(min_correlation), "min_correlation")
         self.checkpoint_s = limits.DURATION_S.check(float(checkpoint_s), "checkpoint_s")
+        default_step = MAP_STEP_PX if heights is None else _RELIEF_MAP_STEP_PX
+        self.map_step_px = int(MAP_STEP.check(float(map_step_px or default_step), "map_step_px"))
         self.stats = MapperStats.from_dict(self.mosaic.state)
         self._last_commit = time.monotonic()
 
@@ -193,71 +196,93 @@ class Mapper:
 
     # ------------------------------------------------------------------------------------ geometry
 
-    def footprint_window(self, camera: Camera, position_m: np.ndarray) -> tuple[int, int, int, int] | None:
-        """The mosaic window (column, row, cols, rows) around the frame's footprint, clipped to the grid, with
-        room for the largest correction; None when it misses the grid."""
+    def footprint_outline_px(self, camera: Camera, position_m: np.ndarray) -> np.ndarray:
+        """The image's outline on the ground (K, 2) in mosaic pixel coordinates (column, row), the control point at
+        ``position_m`` (level)."""
         width, height = camera.resolution_px
         along = np.linspace(0.0, 1.0, _EDGE_SAMPLES)
-        edge_u = np.concatenate([along, along, np.zeros_like(along), np.ones_like(along)]) * (width - 1)
-        edge_v = np.concatenate([np.zeros_like(along), np.ones_like(along), along, along]) * (height - 1)
+        edge_u = np.concatenate([along, np.ones_like(along), along[::-1], np.zeros_like(along)]) * (width - 1)
+        edge_v = np.concatenate([np.zeros_like(along), along, np.ones_like(along), along[::-1]]) * (height - 1)
         rays = camera.rays_m(np.column_stack([edge_u, edge_v]))
         centre = camera.optical_centre_m(position_m)
         depth = (self._ground_z(position_m) - centre[2]) / rays[:, 2]
-        column, row = self.mosaic.grid.pixel_of(centre[0] + depth * rays[:, 0], centre[1] + depth * rays[:, 1])
+        return np.column_stack(self.mosaic.grid.pixel_of(centre[0] + depth * rays[:, 0],
+                                                         centre[1] + depth * rays[:, 1]))
+
+    def footprint_window(self, camera: Camera, position_m: np.ndarray) -> tuple[int, int, int, int] | None:
+        """The mosaic window (column, row, cols, rows) around the frame's footprint, clipped to the grid, with
+        room for the largest correction; None when it misses the grid."""
+        outline = self.footprint_outline_px(camera, position_m)
         margin = self.max_correction_m / self.mosaic.grid.resolution_m + 2.0
-        c0, c1 = max(0, math.floor(column.min() - margin)), min(self.mosaic.grid.cols, math.ceil(column.max() + margin))
-        r0, r1 = max(0, math.floor(row.min() - margin)), min(self.mosaic.grid.rows, math.ceil(row.max() + margin))
+        c0, r0 = (max(0, math.floor(v - margin)) for v in outline.min(axis=0))
+        c1 = min(self.mosaic.grid.cols, math.ceil(outline[:, 0].max() + margin))
+        r1 = min(self.mosaic.grid.rows, math.ceil(outline[:, 1].max() + margin))
         return (c0, r0, c1 - c0, r1 - r0) if c1 - c0 >= 2 and r1 - r0 >= 2 else None
 
     def orthorectify(self, camera: Camera, pixels: np.ndarray, position_m: np.ndarray,
                      window: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
         """The frame on the mosaic window's pixels from the control point at ``position_m`` (level): colour
-        (rows, cols[, 3]) float32 and blend weight (rows, cols), 0 outside the frame."""
+        (rows, cols, channels) uint8 and blend weight (rows, cols) float32, 0 outside the frame."""
         column0, row0, cols, rows = window
         width, height = camera.resolution_px
+        feather_px = 0.25 * min(width, height)
 
-        def frame_pixel(column: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        def frame_pixel(column: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             x_m, y_m = self.mosaic.grid.site_of(column0 + column, row0 + row)
             z_m = np.full_like(x_m, self.ground_z_m) if self.heights is None else self.heights.height_m(x_m, y_m)
             uv = camera.project_m(np.stack([x_m, y_m, z_m], axis=-1), position_m)
-            return uv[..., 0], uv[..., 1]
+            u, v = uv[..., 0], uv[..., 1]
+            inside = np.minimum(np.minimum(u, (width - 1) - u), np.minimum(v, (height - 1) - v)) / feather_px
+            return u, v, np.nan_to_num(inside, nan=-1.0)
 
-        step = MAP_STEP_PX if self.heights is None else _RELIEF_MAP_STEP_PX
-        map_u, map_v = interpolated_map(frame_pixel, cols, rows, step)
-        value = cv2.remap(pixels, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
-        if value.ndim == 2 and self.mosaic.channels == 3:
-            value = np.repeat(value[..., None], 3, axis=2)
-        elif value.ndim == 3 and self.mosaic.channels == 1:
-            value = cv2.cvtColor(value, cv2.COLOR_RGB2GRAY)[..., None]
-        elif value.ndim == 2:
-            value = value[..., None]
-        inside = np.minimum(np.minimum(map_u, (width - 1) - map_u), np.minimum(map_v, (height - 1) - map_v))
-        weight = np.clip(inside / (0.25 * min(width, height)), 0.0, 1.0)
-        weight[~np.isfinite(weight)] = 0.0
-        return value, weight
+        dense = interpolated_map(frame_pixel, cols, rows, self.map_step_px)
+        value = cv2.remap(pixels, np.ascontiguousarray(dense[..., :2]), None, cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+        if value.ndim == 3 and self.mosaic.channels == 1:
+            value = cv2.cvtColor(value, cv2.COLOR_RGB2GRAY)
+        if value.ndim == 2:
+            value = np.repeat(value[..., None], self.mosaic.channels, axis=2)
+        return value, np.clip(dense[..., 2], 0.0, 1.0)
 
     # ------------------------------------------------------------------------------------ registration
 
-    def _register(self, value: np.ndarray, weight: np.ndarray, window: tuple[int, int, int, int]
-                  ) -> tuple[np.ndarray | None, float | None, str]:
-        """The shift (columns, rows) by which the new frame's content lies off the mosaic's, its correlation, and
-        the reason it is not to be used (empty when it is)."""
-        old_value, old_weight = self.mosaic.read(*window)
-        overlap = (old_weight > 0.0) & (weight > 0.05)
-        if overlap.sum() < MIN_OVERLAP * max(1, int((weight > 0.05).sum())):
-            return None, None, "no_overlap"
+    def _registration_window(self, camera: Camera, position_m: np.ndarray, window: tuple[int, int, int, int]
+                             ) -> tuple[int, int, int, int] | None:
+        """Up to MAX_REGISTRATION_PX square of the footprint the mosaic has seen, about the overlap's middle (found
+        at a quarter of the resolution); None when the overlap is less than MIN_OVERLAP of the footprint."""
+        column0, row0, cols, rows = window
+        _, old_weight = self.mosaic.read(*window)
+        seen = old_weight[::4, ::4] > 0.0
+        footprint = np.zeros(seen.shape, np.uint8)
+        outline = (self.footprint_outline_px(camera, position_m) - (column0, row0)) / 4.0
+        cv2.fillPoly(footprint, [np.rint(outline * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
+        overlap = seen & (footprint > 0)
+        if overlap.sum() < MIN_OVERLAP * max(1, int(footprint.sum())):
+            return None
         rows_in, cols_in = np.nonzero(overlap)
+        half = MAX_REGISTRATION_PX // 8
         centre_row, centre_col = int(np.median(rows_in)), int(np.median(cols_in))
-        half = MAX_REGISTRATION_PX // 2
         r0, r1 = max(rows_in.min(), centre_row - half), min(rows_in.max() + 1, centre_row + half)
         c0, c1 = max(cols_in.min(), centre_col - half), min(cols_in.max() + 1, centre_col + half)
-        mask = overlap[r0:r1, c0:c1].astype(np.uint8)
-        reference, moving = grey_levels(old_value[r0:r1, c0:c1]), grey_levels(value[r0:r1, c0:c1])
+        c1, r1 = min(4 * c1, cols) // 4, min(4 * r1, rows) // 4
+        return column0 + 4 * c0, row0 + 4 * r0, 4 * (c1 - c0), 4 * (r1 - r0)
+
+    def _register(self, camera: Camera, pixels: np.ndarray, position_m: np.ndarray,
+                  window: tuple[int, int, int, int]) -> tuple[np.ndarray | None, float | None, str]:
+        """The shift (columns, rows) by which the new frame's content lies off the mosaic's, its correlation, and
+        the reason it is not to be used (empty when it is)."""
+        part = self._registration_window(camera, position_m, window)
+        if part is None or part[2] < 32 or part[3] < 32:
+            return None, None, "no_overlap"
+        value, weight = self.orthorectify(camera, pixels, position_m, part)
+        old_value, old_weight = self.mosaic.read(*part)
+        mask = ((old_weight > 0.0) & (weight > 0.05)).astype(np.uint8)
+        reference, moving = grey_levels(old_value), grey_levels(value)
         shift = np.zeros(2, np.float32)
         correlation = 0.0
         try:
             for scale in (0.5, 1.0):
-                size = (max(8, round(mask.shape[1] * scale)), max(8, round(mask.shape[0] * scale)))
+                size = (round(mask.shape[1] * scale), round(mask.shape[0] * scale))
                 warp = np.array([[1, 0, shift[0] * scale], [0, 1, shift[1] * scale]], np.float32)
                 correlation, warp = cv2.findTransformECC(
                     cv2.resize(reference, size, interpolation=cv2.INTER_AREA),
@@ -287,17 +312,16 @@ class Mapper:
         if window is None:
             return self._drop("outside_map", f"the footprint at {position[:2].tolist()} m misses the mosaic's extent "
                                              f"{self.mosaic.grid.extent_m}")
-        value, weight = self.orthorectify(camera, checked, position, window)
-        shift, correlation, fallback = self._register(value, weight, window)
+        shift, correlation, fallback = self._register(camera, checked, position, window)
         correction = np.zeros(2)
         if not fallback:
             resolution = self.mosaic.grid.resolution_m
             correction = np.array([-shift[0] * resolution, shift[1] * resolution])  # columns east, rows south
             position = position + np.array([*correction, 0.0])
-            value, weight = self.orthorectify(camera, checked, position, window)
             self.stats.registered += 1
         else:
             self.stats.fallbacks[fallback] += 1
+        value, weight = self.orthorectify(camera, checked, position, window)
         self.mosaic.blend(window[0], window[1], value, weight)
         self.stats.placed += 1
         self.stats.last_time_s[camera.name] = float(frame.capture_time_s)

@@ -22,22 +22,25 @@ PATCH_PX = 64
 SEAM_WEIGHT = 0.2
 
 
+def _offset_px(first: np.ndarray, second: np.ndarray, min_response: float) -> tuple[float, float]:
+    """The shift (columns, rows) of ``second``'s content from ``first``'s (two equal square patches), NaN when the
+    correlation peak is not clear."""
+    size = first.shape[0]
+    window = cv2.createHanningWindow((size, size), cv2.CV_32F)
+    (du, dv), response = cv2.phaseCorrelate(grey_levels(first), grey_levels(second), window)
+    return (du, dv) if response >= min_response else (np.nan, np.nan)
+
+
 def patch_offsets_px(first: np.ndarray, second: np.ndarray, seen: np.ndarray, centres_px: np.ndarray,
                      patch_px: int = PATCH_PX, min_response: float = MIN_RESPONSE) -> np.ndarray:
     """The shift (K, 2) (columns, rows) of ``second``'s content from ``first``'s at each patch centre (column,
     row) whose whole patch ``seen`` (a boolean image) covers and whose correlation is clear; NaN rows elsewhere."""
-    grey_a, grey_b = grey_levels(first), grey_levels(second)
-    half = patch_px // 2
-    window = cv2.createHanningWindow((patch_px, patch_px), cv2.CV_32F)
     offsets = np.full((len(centres_px), 2), np.nan)
-    for index, (column, row) in enumerate(np.rint(np.asarray(centres_px)).astype(int)):
-        rows, cols = slice(row - half, row - half + patch_px), slice(column - half, column - half + patch_px)
-        if row - half < 0 or column - half < 0 or row - half + patch_px > seen.shape[0] or \
-                column - half + patch_px > seen.shape[1] or not np.all(seen[rows, cols]):
-            continue
-        (du, dv), response = cv2.phaseCorrelate(grey_a[rows, cols], grey_b[rows, cols], window)
-        if response >= min_response:
-            offsets[index] = (du, dv)
+    for index, (column0, row0) in enumerate(np.rint(np.asarray(centres_px)).astype(int) - patch_px // 2):
+        rows, cols = slice(row0, row0 + patch_px), slice(column0, column0 + patch_px)
+        inside = min(row0, column0) >= 0 and row0 + patch_px <= seen.shape[0] and column0 + patch_px <= seen.shape[1]
+        if inside and np.all(seen[rows, cols]):
+            offsets[index] = _offset_px(first[rows, cols], second[rows, cols], min_response)
     return offsets
 
 
@@ -49,14 +52,21 @@ def _centres(shape: tuple[int, ...], spacing_px: int) -> np.ndarray:
 
 
 def checkpoint_offsets_px(mapper: Mapper, truth: GroundRaster, spacing_px: int = PATCH_PX,
-                          patch_px: int = PATCH_PX) -> np.ndarray:
+                          patch_px: int = PATCH_PX, min_response: float = MIN_RESPONSE) -> np.ndarray:
     """The mosaic's offset (K, 2) from ``truth`` (a site-frame raster of the real ground) at checkpoints every
-    ``spacing_px`` mosaic pixels where the mosaic has seen the whole patch (NaN rows for the rest)."""
-    mosaic, weight = mapper.mosaic.raster()
+    ``spacing_px`` mosaic pixels, one patch at a time, where the mosaic has seen the whole patch (NaN rows for the
+    rest)."""
     grid = mapper.mosaic.grid
-    column, row = np.meshgrid(np.arange(grid.cols, dtype=float), np.arange(grid.rows, dtype=float))
-    reference = truth.sample(*grid.site_of(column, row))
-    return patch_offsets_px(reference, mosaic.pixels, weight > 0.0, _centres(weight.shape, spacing_px), patch_px)
+    centres = _centres((grid.rows - patch_px, grid.cols - patch_px), spacing_px) + patch_px // 2
+    offsets = np.full((len(centres), 2), np.nan)
+    steps = np.arange(patch_px, dtype=float)
+    for index, (column0, row0) in enumerate(centres - patch_px // 2):
+        value, weight = mapper.mosaic.read(int(column0), int(row0), patch_px, patch_px)
+        if np.all(weight > 0.0):
+            column, row = np.meshgrid(column0 + steps, row0 + steps)
+            reference = truth.sample(*(np.asarray(v, np.float32) for v in grid.site_of(column, row)))
+            offsets[index] = _offset_px(reference, value, min_response)
+    return offsets
 
 
 def seam_offsets_px(mapper: Mapper, camera: Camera, first: tuple[np.ndarray, np.ndarray],

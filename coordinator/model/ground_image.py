@@ -67,22 +67,22 @@ class GroundRaster:
         return self.sample(x_m, y_m, outside=None).astype(float)
 
 
-def interpolated_map(function: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]], cols: int,
-                     rows: int, step_px: int = MAP_STEP_PX) -> tuple[np.ndarray, np.ndarray]:
-    """``function(column, row) -> (a, b)`` for every pixel of a cols x rows grid, evaluated exactly every
-    ``step_px`` pixels and bilinearly in between (float32 maps for ``cv2.remap``)."""
+def interpolated_map(function: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, ...]], cols: int, rows: int,
+                     step_px: int = MAP_STEP_PX) -> np.ndarray:
+    """``function(column, row) -> (a, b, ...)`` (two to four arrays) for every pixel of a cols x rows grid as one
+    (rows, cols, N) float32 array, evaluated exactly every ``step_px`` pixels and bilinearly in between; its
+    first two channels, contiguous, are a map for ``cv2.remap``."""
     import cv2
 
-    coarse_cols, coarse_rows = math.ceil((cols - 1) / step_px) + 1, math.ceil((rows - 1) / step_px) + 1
-    column, row = np.meshgrid(np.arange(coarse_cols) * float(step_px), np.arange(coarse_rows) * float(step_px))
-    first, second = function(column, row)
-    coarse = np.dstack([first, second]).astype(np.float32)
-    scale = np.float32(1.0 / step_px)
-    at_x = np.broadcast_to(np.arange(cols, dtype=np.float32) * scale, (rows, cols))
-    at_y = np.broadcast_to((np.arange(rows, dtype=np.float32) * scale)[:, None], (rows, cols))
-    dense = cv2.remap(coarse, np.ascontiguousarray(at_x), np.ascontiguousarray(at_y), cv2.INTER_LINEAR,
-                      borderMode=cv2.BORDER_REPLICATE)
-    return dense[..., 0], dense[..., 1]
+    # Samples at the middles of step x step blocks, one block beyond each edge: cv2.resize's bilinear scaling by
+    # ``step_px`` then lands exactly on the pixels between them.
+    coarse_cols, coarse_rows = math.ceil(cols / step_px) + 2, math.ceil(rows / step_px) + 2
+    offset = (step_px - 1) / 2.0 - step_px
+    column, row = np.meshgrid(np.arange(coarse_cols) * float(step_px) + offset,
+                              np.arange(coarse_rows) * float(step_px) + offset)
+    coarse = np.dstack(function(column, row)).astype(np.float32)
+    dense = cv2.resize(coarse, (coarse_cols * step_px, coarse_rows * step_px), interpolation=cv2.INTER_LINEAR)
+    return dense.reshape(dense.shape[0], dense.shape[1], -1)[step_px:step_px + rows, step_px:step_px + cols]
 
 
 def _open(path: Path, what: str):
@@ -156,8 +156,8 @@ def _to_site(dataset, data: np.ndarray, frame: LocalFrame, source: str) -> Groun
         source_column, source_row = _affine(inverse, np.asarray(easting), np.asarray(northing))
         return np.asarray(source_column) - 0.5, np.asarray(source_row) - 0.5
 
-    map_x, map_y = interpolated_map(source_pixel, cols, rows_out)
-    pixels = cv2.remap(data, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    source_map = np.ascontiguousarray(interpolated_map(source_pixel, cols, rows_out))
+    pixels = cv2.remap(data, source_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return GroundRaster(pixels, (float(x_min), float(y_min), float(x_max), float(y_max)), source)
 
 
