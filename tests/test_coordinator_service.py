@@ -12,6 +12,7 @@ import msgspec
 import numpy as np
 import pytest
 from helpers.coordinator import ROBOT_FILE, SITE_FILE, SITE_NAME, ServiceProcess
+from helpers.geometry import example_site_text
 
 from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError
@@ -197,7 +198,7 @@ def test_realtime_priority_covers_every_thread_zenoh_included(tmp_path: Path):
 def test_bad_files_exit_2_naming_what(tmp_path: Path, capsys):
     generate_key_file(tmp_path / "keys.toml", "k1")
     two_trucks = tmp_path / "site.toml"
-    text = SITE_FILE.read_text()
+    text = example_site_text()
     two_trucks.write_text(text[: text.rindex("[[truck]]")])  # t3 left out: the robot's pair t3/w1 has no truck
     common = ["--robot", str(ROBOT_FILE), "--listen", free_tcp_endpoint(), "--state-dir", str(tmp_path / "state")]
     for argv, expected in (

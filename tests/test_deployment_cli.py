@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.geometry import example_site_text
 
 from coordinator.cli.main import run
 from coordinator.deployment.inputs import load_no_park_zones
@@ -127,7 +128,7 @@ def test_plan_keeps_trucks_out_of_a_geojson_no_park_zone(tmp_path: Path, capsys:
 
 
 def _site_with_trucks(tmp_path: Path, names: list[str]) -> Path:
-    text = PAPER_SITE.read_text().split("[[truck]]")[0]
+    text = example_site_text().split("[[truck]]")[0]
     text += "".join(f'[[truck]]\nname = "{name}"\n' for name in names)
     path = tmp_path / "site.toml"
     path.write_text(text)

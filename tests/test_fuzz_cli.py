@@ -24,6 +24,7 @@ from typing import Any
 
 import pytest
 import tomli_w
+from helpers.geometry import example_site_text
 from helpers.truck import EDS, ROOT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -235,7 +236,7 @@ class InputFile:
 
 def _site_geojson_folder(folder: Path) -> Path:
     """A site whose search area is the GeoJSON file input.geojson next to it."""
-    site = parse_toml((EXAMPLES / "site-paper.toml").read_text(), "site")
+    site = parse_toml(example_site_text(), "site")
     site["search_area"] = {"geojson": "input.geojson"}
     (folder / "site.toml").write_text(tomli_w.dumps(site))
     return folder / "site.toml"

@@ -19,6 +19,12 @@ def example_data(name: str) -> dict[str, Any]:
     return copy.deepcopy(robot_to_dict(load_robot(EXAMPLES / f"{name}.toml")))
 
 
+def example_site_text() -> str:
+    """The example site file's text with its ground image by absolute path, for copies written elsewhere."""
+    image = 'path = "ground-paper.jpg"'
+    return (EXAMPLES / "site-paper.toml").read_text().replace(image, f'path = "{EXAMPLES / "ground-paper.jpg"}"')
+
+
 def edited(name: str, **platform: Any) -> Robot:
     """A shipped example with [platform] fields replaced."""
     data = example_data(name)
