@@ -19,7 +19,7 @@ from coordinator.errors import InputError
 from coordinator.model.camera import Camera, parse_camera
 from coordinator.model.geodesy import LocalFrame
 from coordinator.model.ground_image import GroundRaster
-from coordinator.model.site import load_site
+from coordinator.model.site import load_site, save_site
 from hil.camera.render import Renderer
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -198,3 +198,12 @@ def test_the_example_site_ground_image_covers_the_search_area() -> None:
     assert x_min <= area[:, 0].min() and area[:, 0].max() <= x_max
     assert y_min <= area[:, 1].min() and area[:, 1].max() <= y_max
     assert (EXAMPLES / "ground-paper.jpg").stat().st_size < 2_000_000
+
+
+@pytest.mark.timeout(30)
+def test_a_saved_site_keeps_its_ground_image(tmp_path: Path) -> None:
+    site = load_site(EXAMPLES / "site-paper.toml")
+    (tmp_path / "elsewhere").mkdir()
+    copy = load_site(save_site(site, tmp_path / "elsewhere" / "site.toml"))
+    assert copy.ground_image.path.resolve() == (EXAMPLES / "ground-paper.jpg").resolve()
+    assert copy.ground_image.extent_m == site.ground_image.extent_m == (-28.0, -17.0, 28.0, 31.0)

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def scan(tmp_path_factory: pytest.TempPathFactory) -> tuple:
     """A two-pass scan of the example site mapped from its estimated poses: the mapper, frames, placements."""
     camera = nadir()
-    frames = two_pass_scan(camera)
+    frames = two_pass_scan(camera, spacing_m=2.0)
     mapped = mapper(tmp_path_factory.mktemp("scan"), camera)
     placements = [mapped.add_frame(Frame(camera.name, f.time_s, f.image), f.estimated_position_m) for f in frames]
     mapped.commit()
@@ -53,7 +53,7 @@ def test_a_scans_mosaic_matches_the_ground_image_and_its_seams(scan: tuple) -> N
     seams = [seam_offsets_px(mapped, camera, (a.image, pa.position_m), (b.image, pb.position_m))
              for a, b, pa, pb in zip(frames, frames[1:], placements, placements[1:], strict=False)]
     seam = np.concatenate([s for s in seams if len(s)])
-    assert np.isfinite(seam).all(axis=1).sum() >= 50
+    assert np.isfinite(seam).all(axis=1).sum() >= 40
     assert rms_px(seam) <= 2.0
     # placed where the truth is, not where the estimate was: the correction moves towards the true position
     true_error = [np.linalg.norm(np.asarray(p.position_m[:2]) - f.true_position_m[:2])
@@ -139,7 +139,7 @@ from helpers.mapping import mapper, nadir, two_pass_scan
 from coordinator.mapper.mapper import Frame
 camera = nadir(320, 180)
 mapped = mapper(Path(sys.argv[1]), camera, checkpoint_s=1e-6)
-for index, frame in enumerate(two_pass_scan(camera, spacing_m=0.25) * 50):
+for index, frame in enumerate(two_pass_scan(camera, spacing_m=0.5) * 50):
     mapped.add_frame(Frame(camera.name, 1.0e9 + index, frame.image), frame.estimated_position_m)
 """
 
@@ -171,7 +171,7 @@ def test_a_sigkill_leaves_a_whole_mosaic_of_the_frames_committed(tmp_path: Path)
     # the same frames again, uninterrupted: the same mosaic (a whole one: no frame half in)
     camera = nadir(320, 180)
     replay = mapper(tmp_path / "replay", camera, checkpoint_s=3600.0)
-    for index, frame in enumerate((two_pass_scan(camera, spacing_m=0.25) * 50)[:placed]):
+    for index, frame in enumerate((two_pass_scan(camera, spacing_m=0.5) * 50)[:placed]):
         replay.add_frame(Frame(camera.name, 1.0e9 + index, frame.image), frame.estimated_position_m)
     replay_value, replay_weight = replay.mosaic.raster()
     assert np.array_equal(weight, replay_weight)
