@@ -299,15 +299,25 @@ def _parse_extent(value: Any, source: str, search_area_m: np.ndarray) -> tuple[f
     return x_min, y_min, x_max, y_max
 
 
+def _checked_table(table: Any, source: str, context: str, not_a_table: str, allowed: set[str],
+                   required: tuple[str, ...]) -> Mapping[str, Any]:
+    """``table`` when it is a table of only ``allowed`` fields with every ``required`` one; InputError naming the
+    first problem otherwise (``not_a_table``: what to say when it is no table)."""
+    if not isinstance(table, Mapping):
+        raise InputError(f"{source}: {not_a_table}")
+    unknown = set(table) - allowed
+    if unknown:
+        raise InputError(f"{source}: {context}: unknown field(s) {sorted(unknown)}")
+    for key in required:
+        if key not in table:
+            raise InputError(f"{source}: {context}: missing field '{key}'")
+    return table
+
+
 def _parse_ground_image(table: Any, source: str, base_dir: Path | None, search_area_m: np.ndarray) -> GroundImage:
     """The ``[ground_image]`` table: its files readable as rasters, an extent exactly where one is needed."""
-    if not isinstance(table, Mapping):
-        raise InputError(f"{source}: [ground_image] must be a table")
-    unknown = set(table) - {"path", "extent_m", "height_map"}
-    if unknown:
-        raise InputError(f"{source}: ground_image: unknown field(s) {sorted(unknown)}")
-    if "path" not in table:
-        raise InputError(f"{source}: ground_image: missing field 'path'")
+    table = _checked_table(table, source, "ground_image", "[ground_image] must be a table",
+                           {"path", "extent_m", "height_map"}, ("path",))
     extent = _parse_extent(table["extent_m"], source, search_area_m) if "extent_m" in table else None
     files = {"path": _raster_path(table["path"], source, "ground_image.path", base_dir)}
     if "height_map" in table:
@@ -328,13 +338,8 @@ def _parse_ground_image(table: Any, source: str, base_dir: Path | None, search_a
 
 def _parse_truck(index: int, table: Any, source: str) -> Truck:
     context = f"truck {index + 1}"
-    if not isinstance(table, Mapping):
-        raise InputError(f"{source}: {context}: expected a [[truck]] table")
-    unknown = set(table) - {"name", "position_m", "heading_deg"}
-    if unknown:
-        raise InputError(f"{source}: {context}: unknown field(s) {sorted(unknown)}")
-    if "name" not in table:
-        raise InputError(f"{source}: {context}: missing field 'name'")
+    table = _checked_table(table, source, context, f"{context}: expected a [[truck]] table",
+                           {"name", "position_m", "heading_deg"}, ("name",))
     name = validate.name(table["name"], source, f"{context}.name")
     context = f"truck {index + 1} ({name})"
     position = None
