@@ -159,14 +159,16 @@ def test_a_page_gets_the_scene_and_the_live_state_and_its_estop_latches_the_truc
             await ws.send_str('{"type": "watch"}')
             states = await _messages(ws, lambda m: m["type"] == "state" and m["estimate"] is not None
                                      and len(m["trucks"]) == 3)
-            workspace = await _messages(ws, lambda m: m["type"] == "workspace")
+            if not any(m["type"] == "workspace" for m in states):  # computed after the watch: pushed
+                states += await _messages(ws, lambda m: m["type"] == "workspace")
             await ws.send_str('{"type": "estop"}')
-            return [hello, *states, *workspace], await _messages(ws, lambda m: m["type"] == "reply")
+            return [hello, *states], await _messages(ws, lambda m: m["type"] == "reply")
 
     console = console_for(endpoint, tmp_path)
     with ConsoleThread(console):
         received, replies = asyncio.run(scenario(console.url.replace("http", "ws") + "ws"))
-    hello, state, workspace = received[0], [m for m in received if m["type"] == "state"][-1], received[-1]
+    hello, state = received[0], [m for m in received if m["type"] == "state"][-1]
+    workspace = [m for m in received if m["type"] == "workspace"][-1]
     assert [truck["name"] for truck in hello["scene"]["trucks"]] == ["t1", "t2", "t3"]
     assert hello["map"]["note"].startswith("no site map")
     assert np.allclose(state["estimate"]["position_m"], POSITION_M, atol=1e-3)

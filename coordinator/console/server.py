@@ -4,11 +4,12 @@
 (``coordinator.client.CoordinatorClient``): a status request every ``STATUS_PERIOD_S`` and the estimate
 subscription, on threads of its own; stop and e-stop requests go out on a pool of their own, so a slow
 status reply never delays an e-stop. ``Console`` serves ``static/`` and ``/ws``: on connect a page gets the
-``hello`` (the scene, the workspace at the current height, the site map); after it sends ``watch``, a
-``state`` at every new estimate or status reply (at least every ``PUSH_PERIOD_S``, at most every
-``MIN_PUSH_INTERVAL_S``), ``workspace`` when the platform enters another height band, ``map`` when the site map
-changes. Of what a page sends only ``watch``, ``stop`` and ``estop`` are accepted (``requests``); every refusal
-is a ``refused`` message to that page and a log line, and the server keeps serving.
+``hello`` (the scene, the workspace at the current height, the site map); when it sends ``watch``, the workspace
+and the map again (they may have changed meanwhile), then a ``state`` at every new estimate or status reply (at
+least every ``PUSH_PERIOD_S``, at most every ``MIN_PUSH_INTERVAL_S``), ``workspace`` when the platform enters
+another height band, ``map`` when the site map changes. Of what a page sends only ``watch``, ``stop`` and
+``estop`` are accepted (``requests``); every refusal is a ``refused`` message to that page and a log line, and
+the server keeps serving.
 """
 
 from __future__ import annotations
@@ -319,9 +320,11 @@ class Console:
         except Refused as refusal:
             await self._refuse(page, str(refusal))
             return
-        if kind == "watch":
+        if kind == "watch":  # what changed since the hello comes first: pushes reach only watching pages
             page.watching = True
-            await page.send(_encode(self.state()))
+            for message in (self._workspace_message, self._map_message, self.state()):
+                if message is not None:
+                    await page.send(_encode(message))
             return
         log.info("%s from the page at %s", kind, page.peer)
         try:
