@@ -139,7 +139,7 @@ def test_a_raw_websocket_client_can_only_watch_stop_and_estop(run: FleetRun, con
                     await (ws.send_bytes(attempt) if isinstance(attempt, bytes) else ws.send_str(attempt))
                     refusals.append(await ws.receive_json(timeout=10.0))
                 await ws.send_str(json.dumps({"type": "watch"}))
-                state = await ws.receive_json(timeout=10.0)
+                state = [message async for message in _until(ws, "state")][-1]
                 await ws.send_str(json.dumps({"type": "stop"}))
                 replies = [message async for message in _until(ws, "reply")]
             async with session.ws_connect(console.ws_url) as flood:
