@@ -186,3 +186,16 @@ def test_projection_is_browns_model_and_rays_invert_it() -> None:
     east, north = level.project_m(np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), np.array([0.0, 0.0, 5.5]))
     assert east[0] > level.principal_point_px[0] and north[1] < level.principal_point_px[1]
     assert np.isnan(level.project_m(np.array([[0.0, 0.0, 9.0]]), np.array([0.0, 0.0, 5.5]))).all()
+
+
+def test_a_binned_stream_sees_the_same_footprint_with_coarser_pixels() -> None:
+    camera = load_robot(EXAMPLES / "paper-triangle.toml").cameras[0]  # 4096 x 3000
+    binned = camera.binned(4)
+    assert binned.resolution_px == (1024, 750)
+    assert binned.footprint_size_m(7.2) == pytest.approx(camera.footprint_size_m(7.2))
+    assert binned.ground_sample_distance_m(7.2) == pytest.approx(4 * camera.ground_sample_distance_m(7.2))
+    odd = _camera(resolution_px=[1001, 750], focal_length_mm=8.0, sensor_size_mm=[10.01, 7.5]).binned(2)
+    assert odd.resolution_px == (500, 375) and odd.sensor_size_mm == pytest.approx((10.0, 7.5))  # what 500 bins see
+    for factor in (0, -2, 1.5):
+        with pytest.raises(InputError, match="binning must be a whole number"):
+            camera.binned(factor)  # type: ignore[arg-type]

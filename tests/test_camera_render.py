@@ -21,6 +21,7 @@ from coordinator.model.geodesy import LocalFrame
 from coordinator.model.ground_image import GroundRaster
 from coordinator.model.site import load_site, save_site
 from hil.camera.render import Renderer
+from hil.camera.scan import flight_frames
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 PIXEL_M = 0.01
@@ -120,6 +121,26 @@ def test_motion_blur_grows_with_speed_along_the_motion() -> None:
         assert length_px == pytest.approx(speed * camera.exposure_s * pixels_per_m, rel=0.1)
         assert variance[1] == pytest.approx(still[1], abs=0.1)  # nothing across the motion
     assert fast[0] > slow[0] > still[0]
+
+
+@pytest.mark.timeout(30)
+def test_a_flown_paths_frames_are_rendered_at_the_true_pose_and_carry_the_estimate() -> None:
+    """One frame per metre of a flight logged at 100 Hz, each at its true position and velocity, with the
+    estimate of its time; a frame whose time has no estimate is left out."""
+    camera = _camera(distortion=[])
+    renderer = Renderer(camera, _dots(np.array([[0.0, 0.0], [2.0, 0.5]])), noise_dn=0.0)
+    times_s = 1000.0 + np.arange(0.0, 6.0, 0.01)
+    positions_m = np.column_stack([0.5 * (times_s - 1000.0), np.zeros_like(times_s), np.full_like(times_s, 3.3)])
+
+    def estimate_m(time_s: float) -> np.ndarray | None:
+        return None if time_s < 1001.0 else np.array([0.5 * (time_s - 1000.0) + 0.004, 0.0, 3.3])
+
+    frames = flight_frames(renderer, times_s, positions_m, 1.0, estimate_m)
+    assert [round(frame.true_position_m[0], 6) for frame in frames] == [1.0, 2.0]  # 0 m: no estimate; 3 m: beyond
+    for frame in frames:
+        assert frame.estimated_position_m[0] - frame.true_position_m[0] == pytest.approx(0.004)
+        assert frame.velocity_mps == pytest.approx([0.5, 0.0, 0.0])
+        assert np.array_equal(frame.image, renderer.render(frame.true_position_m, frame.velocity_mps))
 
 
 def _site_with(tmp_path: Path, table: dict) -> Path:

@@ -36,9 +36,10 @@ from coordinator.cli.scan import format_plan, scan_capture
 from coordinator.client import CoordinatorClient
 from coordinator.errors import InputError, Refusal
 from coordinator.model import limits
+from coordinator.model.camera import Camera
 from coordinator.model.polygons import signed_distance_m
 from coordinator.model.robot import load_robot
-from coordinator.model.site import load_site
+from coordinator.model.site import Site, load_site
 from coordinator.motion.path_runner import MoveState
 from coordinator.motion.planner import MotionLimits, PlannerConfig
 from coordinator.search.coverage import CoveragePlan, plan_coverage
@@ -58,6 +59,9 @@ START_ATTEMPTS = 3
 # The scan may run this much longer than planned (a loaded machine) before the demo gives up on it.
 _END_WAIT_FACTOR = 2.0
 _END_WAIT_EXTRA_S = 60.0
+# The camera's preview stream the demo maps (4096 x 3000 binned to 1024 x 750), and the estimates' longest gap.
+STREAM_BINNING = 4
+ESTIMATE_GAP_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,7 @@ class DemoResult:
     plot_path: Path | None
     map_plot_path: Path | None
     workdir: Path
+    live_map: LiveMap | None = None  # the mosaic of the scan's frames, when one was asked for
 
     def summary(self) -> dict[str, Any]:
         """JSON-able summary."""
@@ -91,13 +96,102 @@ class DemoResult:
             "site_map": {"frames_recorded": self.frames_recorded, "recorded_coverage": self.recorded_coverage},
             "plot": str(self.plot_path) if self.plot_path else None,
             "map_plot": str(self.map_plot_path) if self.map_plot_path else None, "workdir": str(self.workdir),
+            "live_map": None if self.live_map is None else self.live_map.summary(),
         }
 
 
+@dataclass(frozen=True)
+class LiveMap:
+    """The scan's mosaic (``coordinator.mapper``) from the HIL camera's frames, placed from the estimates."""
+
+    geotiff_path: Path
+    png_path: Path
+    frames: int
+    placed: int
+    registered: int
+    registration_rms_px: float  # the mosaic against the site's ground image, in mosaic pixels
+    resolution_m: float
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-able summary."""
+        return {"geotiff": str(self.geotiff_path), "png": str(self.png_path), "frames": self.frames,
+                "placed": self.placed, "registered": self.registered,
+                "registration_rms_px": self.registration_rms_px, "resolution_m": self.resolution_m}
+
+
+class _EstimateTrack:
+    """The coordinator's estimates as they arrive (wall clock), for the frames' estimated positions."""
+
+    def __init__(self, client: CoordinatorClient, site_name: str) -> None:
+        self._key = p.estimate_key(site_name)
+        self._times_s: list[float] = []
+        self._positions_m: list[tuple[float, float, float]] = []
+        self._subscriber = client.session.declare_subscriber(self._key, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        try:
+            estimate = p.unpack(sample.payload, self._key, p.Estimate).body
+        except p.ProtocolError:
+            return
+        self._times_s.append(time.time())
+        self._positions_m.append(estimate.position_m)
+
+    def close(self) -> None:
+        """Stop listening."""
+        self._subscriber.undeclare()
+
+    def position_at(self, time_s: float) -> np.ndarray | None:
+        """The estimate at ``time_s`` (UNIX), interpolated; None outside what was heard or across a gap."""
+        times = np.array(self._times_s)
+        index = int(np.searchsorted(times, time_s))
+        if index == 0 or index == len(times) or times[index] - times[index - 1] > ESTIMATE_GAP_S:
+            return None
+        positions = np.array(self._positions_m)
+        return np.array([np.interp(time_s, times, positions[:, axis]) for axis in range(3)])
+
+
+def build_live_map(site: Site, camera: Camera, times_s: np.ndarray, positions_m: np.ndarray,
+                   estimate_m: Callable[[float], np.ndarray | None], spacing_m: float, directory: Path,
+                   geotiff_path: Path) -> LiveMap:
+    """Render the HIL camera's frames along the flown path (the plant's truth), map them from the estimates with
+    ``coordinator.mapper``, write the GeoTIFF and a PNG beside it, and measure the mosaic against the ground."""
+    import cv2
+
+    from coordinator.mapper.export import write_geotiff
+    from coordinator.mapper.mapper import Frame, Mapper, Placement
+    from coordinator.mapper.quality import checkpoint_offsets_px, rms_px
+    from hil.camera.render import Renderer
+    from hil.camera.scan import flight_frames
+
+    if site.ground_image is None:
+        raise InputError(f"{site.source}: no [ground_image] for the HIL camera to render")
+    ground = site.ground_image.load(site.frame)
+    frames = flight_frames(Renderer(camera, ground), times_s, positions_m, spacing_m, estimate_m)
+    reach_m = float(np.abs(camera.footprint_m(SCAN_HEIGHT_M)).max()) + 1.0
+    low, high = site.search_area_m.min(axis=0) - reach_m, site.search_area_m.max(axis=0) + reach_m
+    resolution_m = round(camera.ground_sample_distance_m(
+        camera.optical_centre_height_m(SCAN_HEIGHT_M)), 4)
+    mapper = Mapper(directory, (camera,), (float(low[0]), float(low[1]), float(high[0]), float(high[1])),
+                    resolution_m)
+    placements = [mapper.add_frame(Frame(camera.name, frame.time_s, frame.image), frame.estimated_position_m)
+                  for frame in frames]
+    mapper.commit()
+    write_geotiff(mapper.mosaic, site.frame, geotiff_path)
+    raster, weight = mapper.mosaic.raster()
+    pixels = raster.pixels if raster.pixels.ndim == 3 else np.repeat(raster.pixels[..., None], 3, axis=2)
+    alpha = np.where(weight > 0.0, 255, 0).astype(np.uint8)[..., None]
+    png_path = geotiff_path.with_suffix(".png")
+    cv2.imwrite(str(png_path), np.concatenate([pixels[..., ::-1], alpha], axis=2))
+    return LiveMap(geotiff_path, png_path, len(frames), sum(isinstance(p_, Placement) for p_ in placements),
+                   mapper.stats.registered, rms_px(checkpoint_offsets_px(mapper, ground)), resolution_m)
+
+
 def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_mps: float = DEFAULT_SPEED_MPS,
-             show: Callable[[str], None] = print, map_plot_path: Path | None = None) -> DemoResult:
+             show: Callable[[str], None] = print, map_plot_path: Path | None = None,
+             mosaic_path: Path | None = None) -> DemoResult:
     """Run the demo; ``show`` receives the plan and the live status text. Every process ends before it returns.
-    ``map_plot_path``: where to draw the site map the scan recorded (``rdcr map show``'s figure)."""
+    ``map_plot_path``: where to draw the site map the scan recorded (``rdcr map show``'s figure);
+    ``mosaic_path``: where to write the scan's mosaic as a GeoTIFF (a PNG beside it)."""
     from hil.fleet import (  # the HIL only for this command
         HilFleet,
         bring_up,
@@ -138,6 +232,7 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
                  f"{plan.speed_mps:.2f} m/s, about {plan.duration_s:.0f} s")
             plant_log = PlantLog(fleet.plant_log_path)
             mark = plant_log.mark()
+            estimates = _EstimateTrack(client, site.name)
             request = p.PathRequest([tuple(map(float, w)) for w in waypoints[1:]], plan.speed_mps,
                                     capture=scan_capture(plan))
             reply = start_move(client, request, START_ATTEMPTS, show=live, on_refusal=lambda attempt, refused: show(
@@ -149,6 +244,7 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
             if move["state"] != MoveState.DONE:
                 raise Refusal(f"demo: the scan ended {move['state']}: {move['reason']}")
             duration_s = time.monotonic() - began
+            estimates.close()
             show(format_status(client.request(p.StatusRequest()).data))
         records = plant_log.since(mark)
     positions = records.position_m
@@ -163,9 +259,17 @@ def run_demo(workdir: Path | None = None, plot_path: Path | None = None, speed_m
         recorded_coverage = float(shapely.intersection(seen_ground(frames), area).area / area.area)
         if map_plot_path is not None:
             plot_site_map(map_plot_path, site_map, site, robot=robot, scan_height_m=SCAN_HEIGHT_M)
+    live_map = None
+    if mosaic_path is not None:
+        show(f"mapping the scan: the HIL camera's frames ({camera.name} binned {STREAM_BINNING}x{STREAM_BINNING}) "
+             "placed from the coordinator's estimates")
+        stream = camera.binned(STREAM_BINNING)
+        live_map = build_live_map(site, stream, records.t_s, positions, estimates.position_at,
+                                  min(stream.footprint_size_m(SCAN_HEIGHT_M)) * (1.0 - SCAN_OVERLAP) / 2.0,
+                                  workdir / "map", mosaic_path)
     return DemoResult(waypoints, plan, duration_s, outside_m, deviation.rms_m, deviation.p99_m, deviation.max_m,
                       float(np.linalg.norm(positions[-1] - waypoints[-1])), len(frames), recorded_coverage,
-                      plot_path, map_plot_path, workdir)
+                      plot_path, map_plot_path, workdir, live_map)
 
 
 def write_plot(path: Path, waypoints_m: np.ndarray, positions_m: np.ndarray, times_s: np.ndarray,
@@ -208,7 +312,7 @@ def _demo(args: argparse.Namespace) -> CommandResult:
     if args.speed <= 0 or args.speed > 1.0:
         raise InputError(f"--speed must be within (0, 1] m/s, got {args.speed}")
     show = (lambda text: None) if args.json else (lambda text: print(text, flush=True))
-    result = run_demo(args.workdir, args.png, args.speed, show, args.map_png)
+    result = run_demo(args.workdir, args.png, args.speed, show, args.map_png, args.mosaic)
     summary = result.summary()
     deviation = summary["path_deviation_mm"]
     text = (f"scan done in {result.duration_s:.1f} s (planned {result.plan.duration_s:.1f} s), camera coverage "
@@ -218,7 +322,12 @@ def _demo(args: argparse.Namespace) -> CommandResult:
             f"RMS {deviation['rms']:.2f} mm, p99 {deviation['p99']:.2f} mm, max {deviation['max']:.2f} mm; "
             f"final error {summary['final_error_mm']:.2f} mm"
             + (f"; plot: {result.plot_path}" if result.plot_path else "")
-            + (f"; site map: {result.map_plot_path}" if result.map_plot_path else "") + f"; logs: {result.workdir}")
+            + (f"; site map: {result.map_plot_path}" if result.map_plot_path else "")
+            + (f"; mosaic: {result.live_map.geotiff_path} and {result.live_map.png_path.name} ({result.live_map.placed}"
+               f" of {result.live_map.frames} frames, {result.live_map.registered} registered, "
+               f"{result.live_map.registration_rms_px:.2f} px RMS against the ground image at "
+               f"{result.live_map.resolution_m * 1e3:.1f} mm/px)" if result.live_map else "")
+            + f"; logs: {result.workdir}")
     return CommandResult(summary, text)
 
 
@@ -228,6 +337,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     demo.add_argument("--png", type=Path, default=Path("rdcr-demo.png"), help="plot of planned vs actual path")
     demo.add_argument("--map-png", dest="map_png", type=Path, default=Path("rdcr-demo-map.png"),
                       help="the site map the scan recorded: coverage, workspace, trucks (default %(default)s)")
+    demo.add_argument("--mosaic", type=Path, default=Path("rdcr-demo-mosaic.tif"),
+                      help="the scan's mosaic from the HIL camera: a GeoTIFF, and a PNG beside it "
+                           "(default %(default)s)")
     demo.add_argument("--workdir", type=Path, default=None, help="where logs go (default: a new temp folder)")
     demo.add_argument("--speed", type=Quantity(limits.SPEED_MPS), default=DEFAULT_SPEED_MPS,
                       help="scan speed, m/s (default %(default)s, the field's)")

@@ -254,6 +254,19 @@ class Camera:
         fraction = validate.finite(overlap, "overlap", OVERLAP)
         return self.frame_rate_hz * along_track_m * (1.0 - fraction)
 
+    def binned(self, factor: int) -> Camera:
+        """The same camera streaming ``factor`` x ``factor`` binned pixels (a preview stream): the same lens,
+        sensor and footprint, ``factor`` times fewer pixels each way (the resolution rounded down)."""
+        if not isinstance(factor, int) or factor < 1:
+            raise InputError(f"camera {self.name}: binning must be a whole number of pixels >= 1, got {factor!r}")
+        width_px, height_px = (size // factor for size in self.resolution_px)
+        table = self.to_dict()
+        table["resolution_px"] = [width_px, height_px]
+        if self.sensor_size_mm is not None:  # the active area the binned pixels cover
+            table["sensor_size_mm"] = [self.sensor_size_mm[0] * width_px * factor / self.resolution_px[0],
+                                       self.sensor_size_mm[1] * height_px * factor / self.resolution_px[1]]
+        return parse_camera(table, f"camera {self.name}", f"binned {factor}x{factor}")
+
     def to_dict(self) -> dict[str, Any]:
         """The camera as a robot file's ``[[camera]]`` table."""
         data: dict[str, Any] = {"name": self.name, "kind": self.kind, "resolution_px": list(self.resolution_px)}

@@ -8,6 +8,7 @@ estimator's error and the platform's swing would put it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,4 +55,25 @@ def scan_frames(renderer: Renderer, waypoints_m: np.ndarray, spacing_m: float, s
     return frames
 
 
-__all__ = ["ScanFrame", "points_along", "scan_frames"]
+def flight_frames(renderer: Renderer, times_s: np.ndarray, positions_m: np.ndarray, spacing_m: float,
+                  estimate_m: Callable[[float], np.ndarray | None]) -> list[ScanFrame]:
+    """The frames of a flown path (the plant's true positions (N, 3) at ``times_s``, UNIX seconds): one each
+    ``spacing_m`` of horizontal travel, rendered at the true pose and velocity there, with ``estimate_m(time_s)``
+    (what the coordinator estimated then) as its estimated position; a frame without an estimate is left out."""
+    times, positions = np.asarray(times_s, dtype=float), np.asarray(positions_m, dtype=float)
+    travelled_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions[:, :2], axis=0), axis=1))])
+    picks = np.unique(np.searchsorted(travelled_m, np.arange(0.0, travelled_m[-1] + 1e-9, spacing_m)))
+    frames = []
+    for index in picks[picks < len(times)]:
+        estimated = estimate_m(float(times[index]))
+        if estimated is None:
+            continue
+        before, after = max(index - 1, 0), min(index + 1, len(times) - 1)
+        span_s = times[after] - times[before]
+        velocity = (positions[after] - positions[before]) / span_s if span_s > 0.0 else np.zeros(3)
+        frames.append(ScanFrame(float(times[index]), positions[index], np.asarray(estimated, dtype=float), velocity,
+                                renderer.render(positions[index], velocity)))
+    return frames
+
+
+__all__ = ["ScanFrame", "flight_frames", "points_along", "scan_frames"]
