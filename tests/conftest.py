@@ -35,7 +35,9 @@ def vcan() -> Iterator[str]:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """With pytest-xdist (``-n 2 --dist loadgroup``) the multi-process HIL tests run one at a time on one
-    worker, beside the in-process tests on the other: two HIL fleets never share the machine."""
+    worker, beside the in-process tests on the other: two HIL fleets never share the machine. A HIL test marked
+    ``beside_fleet`` starts no fleet (its trucks run in the test's process, or it starts one service): it runs on
+    whichever worker is free, as the in-process tests do."""
     for item in items:
-        if item.get_closest_marker("hil") is not None:
+        if item.get_closest_marker("hil") is not None and item.get_closest_marker("beside_fleet") is None:
             item.add_marker(pytest.mark.xdist_group("hil"))
