@@ -28,7 +28,7 @@ from firmware_host.runtime.epoch_file import EpochFile
 from firmware_host.wire.key_file import generate_key_file
 from firmware_host.wire.timescale import ramp_extent_s
 
-pytestmark = [pytest.mark.hil, pytest.mark.beside_fleet]
+pytestmark = pytest.mark.hil
 
 START_M = (0.0, 0.0, 3.0)
 OFFSETS_S = {"t1": 1000.0, "t2": -50.0, "t3": 0.0}

@@ -19,7 +19,7 @@ from firmware_host.control.setpoints import Setpoint
 from hil.drives.drive import EmulatedDrive
 from hil.world import World
 
-pytestmark = [pytest.mark.hil, pytest.mark.beside_fleet]  # emulated drives and the truck agent on a CAN bus
+pytestmark = pytest.mark.hil  # emulated drives and the truck agent on a CAN bus
 
 
 @dataclasses.dataclass
