@@ -35,9 +35,7 @@ def vcan() -> Iterator[str]:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """With pytest-xdist (``-n 2 --dist loadgroup``) the multi-process HIL tests run one at a time on one
-    worker, beside the in-process tests on the other: two HIL fleets never share the machine. A HIL test marked
-    ``beside_fleet`` starts no fleet (its trucks run in the test's process, or it starts one service): it runs on
-    whichever worker is free, as the in-process tests do."""
+    worker, beside the in-process tests on the other: two HIL fleets never share the machine."""
     for item in items:
-        if item.get_closest_marker("hil") is not None and item.get_closest_marker("beside_fleet") is None:
+        if item.get_closest_marker("hil") is not None:
             item.add_marker(pytest.mark.xdist_group("hil"))

@@ -108,7 +108,7 @@ def test_the_site_workflow_from_the_command_line(fleet):
 
     # A move, waited for; then one outside the workspace, refused with where and why.
     target = (1.0, 0.5, 2.5)
-    result = rdcr.until_accepted("move", *map(str, target), "--speed", "0.7", "--wait")
+    result = rdcr.until_accepted("move", *map(str, target), "--speed", "0.4", "--wait")
     assert result["move"]["state"] == "done", result
     assert np.linalg.norm(np.array(fleet.plant_position_m()) - target) < 0.02
     code, payload = rdcr("move", "0", "0", "12")

@@ -26,7 +26,7 @@ from coordinator.zenoh_session import free_tcp_endpoint
 from firmware_host import wire as p
 from firmware_host.wire.key_file import generate_key_file, load_keyring
 
-pytestmark = [pytest.mark.hil, pytest.mark.beside_fleet]
+pytestmark = pytest.mark.hil
 
 
 @pytest.fixture(scope="module")

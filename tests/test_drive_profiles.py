@@ -99,7 +99,6 @@ def test_a_bad_homing_field_is_named(tmp_path: Path, text: str, message: str) ->
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 def test_a_drive_scaling_positions_unlike_the_truck_file_does_not_boot(tmp_path: Path) -> None:
     """A feed constant of 2048 units per revolution against the truck file's 4096 counts: every length would
@@ -156,7 +155,6 @@ POWER_CYCLE_REASON = {"rdcr-emulated": "rebooted or its encoder lost position",
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("profile", sorted(PROFILE_EDS))
 def test_each_profile_boots_homes_runs_and_keeps_its_homing_but_not_across_a_power_cycle(
@@ -187,7 +185,6 @@ def test_each_profile_boots_homes_runs_and_keeps_its_homing_but_not_across_a_pow
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 def test_optional_objects_a_drive_lacks_are_skipped_with_a_line(tmp_path: Path,
                                                                 caplog: pytest.LogCaptureFixture) -> None:
@@ -198,7 +195,6 @@ def test_optional_objects_a_drive_lacks_are_skipped_with_a_line(tmp_path: Path,
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 def test_the_elmo_model_keeps_its_brake_until_the_mask_gives_the_output_to_the_master() -> None:
     """0x60FE:02 defaults to 0 on an Elmo Gold: clearing 0x60FE:01 alone leaves the brake holding."""
     channel = f"elmo-{id(object())}"
@@ -221,7 +217,6 @@ def test_the_elmo_model_keeps_its_brake_until_the_mask_gives_the_output_to_the_m
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("profile", sorted(PROFILE_EDS))
 def test_the_brake_holds_the_load_while_the_agent_boots_the_drive(tmp_path: Path, profile: str) -> None:
@@ -243,7 +238,6 @@ def test_the_brake_holds_the_load_while_the_agent_boots_the_drive(tmp_path: Path
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 def test_a_warning_emcy_of_the_profile_is_logged_and_the_winch_keeps_running(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
@@ -268,7 +262,6 @@ def test_a_warning_emcy_of_the_profile_is_logged_and_the_winch_keeps_running(
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 def test_a_drive_scaling_its_positions_runs_the_winch_in_the_truck_files_counts(tmp_path: Path) -> None:
     """The drive's position unit is 1/1000 of a motor revolution (0x6092 feed 1000, encoder 4096 increments per
@@ -317,7 +310,6 @@ def _wait_settled_at(executor, target_m: float) -> None:
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("profile", sorted(PROFILE_EDS))
 def test_a_power_cycle_while_the_agent_runs_unhomes_and_stops_the_winch(tmp_path: Path, profile: str) -> None:
@@ -356,7 +348,6 @@ PROBED = {"rdcr-emulated": (0x524, [35, 37, 17], RDCR_MODES), "cia402-standard":
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("profile", sorted(PROFILE_EDS))
 def test_rdcr_winch_probe_reports_a_drive_that_fits_its_profile(tmp_path: Path, profile: str,
@@ -376,7 +367,6 @@ def test_rdcr_winch_probe_reports_a_drive_that_fits_its_profile(tmp_path: Path, 
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 def test_rdcr_winch_probe_names_what_the_drive_lacks_though_its_eds_claims_it(tmp_path: Path) -> None:
     """The truck file's EDS says 0x2000, 0x1006 and 0x6007 exist; the drive on the bus is the standard one."""
@@ -391,7 +381,6 @@ def test_rdcr_winch_probe_names_what_the_drive_lacks_though_its_eds_claims_it(tm
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 def test_a_homing_method_the_drive_does_not_list_is_a_problem(tmp_path: Path) -> None:
     profile = dataclasses.replace(load_profile("rdcr-emulated", ROOT), switch_method=18)
     config = make_config(tmp_path)
@@ -423,7 +412,6 @@ def _two_winch_truck(eds: Path, data: dict | None = None) -> dict:
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("declared", [True, False], ids=["limit-in-eds", "limit-only-in-firmware"])
 def test_a_drive_refusing_a_value_leaves_its_winch_disabled_and_the_other_running(tmp_path: Path,

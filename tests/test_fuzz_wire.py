@@ -899,7 +899,6 @@ def live_batch(draw: st.DrawFn, cls: type) -> list[Case]:
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("cls", COMMAND_TYPES, ids=TYPE_IDS)
 @fuzz_settings("live")
@@ -932,7 +931,6 @@ BEYOND_TYPES = [cls for cls in COMMAND_TYPES if BEYOND_LIMITS.get(cls, ("", None
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("cls", BEYOND_TYPES, ids=[cls.__name__ for cls in BEYOND_TYPES])
 def test_valid_commands_beyond_the_trucks_limits_are_refused_and_never_act(fresh_truck, caplog, cls):

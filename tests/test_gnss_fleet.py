@@ -53,7 +53,6 @@ def publishing_truck(tmp_path):
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 def test_the_agent_publishes_its_averaged_pole_top_fix(publishing_truck):
     _, network, site, top = publishing_truck
@@ -78,7 +77,6 @@ def test_the_agent_publishes_its_averaged_pole_top_fix(publishing_truck):
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(90)
 def test_calibrate_gps_fleet_takes_the_published_fixes(publishing_truck, tmp_path, capsys):
     endpoint, _, _, top = publishing_truck
@@ -95,7 +93,6 @@ def test_calibrate_gps_fleet_takes_the_published_fixes(publishing_truck, tmp_pat
 
 
 @pytest.mark.hil
-@pytest.mark.beside_fleet
 @pytest.mark.timeout(60)
 def test_calibrate_gps_fleet_without_any_fix_is_refused(tmp_path, capsys):
     endpoint = free_tcp_endpoint()
