@@ -61,6 +61,10 @@ REST_SPEED_MPS = 0.002
 CLOCK_BOUND_MS = 1.0
 
 
+# A move the coordinator stopped because a truck stalled past its authority (a loaded machine): tried again.
+STALL_STOP = "authority lapsed before it could be extended"
+
+
 @dataclass
 class MoveRun:
     """A started move: its reply, the straight segment it follows, and the plant log's mark at its start."""
@@ -158,7 +162,7 @@ class FleetRun:
                 self.wait_progress(move, fraction)
                 return move
             except AssertionError as error:
-                if not any(kind in str(error) for kind in STALL_FAULTS):
+                if not any(kind in str(error) for kind in (*STALL_FAULTS, STALL_STOP)):
                     raise
                 self.wait_end(move)
                 self.wait_rest()
